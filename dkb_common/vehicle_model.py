@@ -1,0 +1,182 @@
+"""Vehicle dynamics for simulation: eq. 1 behind an imperfect velocity controller.
+
+Frames: world NWU (x north, y west, z up), body FLU (x forward, y left, z up), yaw psi
+counter-clockwise about +z with 0 facing +x. The model has no roll or pitch of its own;
+body <-> world rotations use yaw only. MAVLink NED/FRD differ from ours by negating y and z
+(and yaw, yaw rate).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+Vec3 = tuple[float, float, float]
+
+ZERO3: Vec3 = (0.0, 0.0, 0.0)
+
+
+def _check_vec3(name: str, v: Vec3) -> None:
+    if len(v) != 3:
+        raise ValueError(f"{name}: expected 3 components, got {len(v)}")
+    if not all(math.isfinite(c) for c in v):
+        raise ValueError(f"{name}: non-finite component in {v!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class VehicleModelParams:
+    """Velocity-controller imperfection; tau_s=0 and a_max=inf track exactly."""
+
+    tau_s: float = 0.3  # first-order lag of the velocity loop
+    a_max_m_s2: float = 3.0  # bound on |dv/dt| (norm over x, y, z)
+    yaw_tau_s: float = 0.1  # first-order lag of the yaw-rate loop
+    yaw_acc_max_rad_s2: float = math.inf
+
+    def __post_init__(self) -> None:
+        for name in ("tau_s", "yaw_tau_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name}: must be finite and >= 0, got {value!r}")
+        for name in ("a_max_m_s2", "yaw_acc_max_rad_s2"):
+            value = getattr(self, name)
+            if math.isnan(value) or value <= 0.0:
+                raise ValueError(f"{name}: must be > 0 (inf allowed), got {value!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class VehicleState:
+    """True vehicle state in world NWU; accel_m_s2 is the last step's mean acceleration."""
+
+    position_m: Vec3 = ZERO3
+    velocity_m_s: Vec3 = ZERO3
+    yaw_rad: float = 0.0
+    yaw_rate_rad_s: float = 0.0
+    accel_m_s2: Vec3 = field(default=ZERO3)
+
+    def __post_init__(self) -> None:
+        _check_vec3("position_m", self.position_m)
+        _check_vec3("velocity_m_s", self.velocity_m_s)
+        _check_vec3("accel_m_s2", self.accel_m_s2)
+        if not math.isfinite(self.yaw_rad):
+            raise ValueError(f"yaw_rad: non-finite {self.yaw_rad!r}")
+        if not math.isfinite(self.yaw_rate_rad_s):
+            raise ValueError(f"yaw_rate_rad_s: non-finite {self.yaw_rate_rad_s!r}")
+
+
+def wrap_angle(a_rad: float) -> float:
+    """Wrap an angle to [-pi, pi)."""
+    return (a_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def body_to_world(v_body_flu: Vec3, yaw_rad: float) -> Vec3:
+    """Rotate a body FLU vector into world NWU by yaw (Rz(psi) v)."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    x, y, z = v_body_flu
+    return (c * x - s * y, s * x + c * y, z)
+
+
+def world_to_body(v_world_nwu: Vec3, yaw_rad: float) -> Vec3:
+    """Rotate a world NWU vector into body FLU by yaw (Rz(psi)^T v)."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    x, y, z = v_world_nwu
+    return (c * x + s * y, -s * x + c * y, z)
+
+
+def to_ned(v: Vec3) -> Vec3:
+    """NWU -> NED or FLU -> FRD (and back: the map is its own inverse)."""
+    return (v[0], -v[1], -v[2])
+
+
+from_ned = to_ned
+
+
+def yaw_to_ned(yaw_rad: float) -> float:
+    """Our yaw (CCW about +z up) -> NED yaw (CW about +z down); also for yaw rates."""
+    return -yaw_rad
+
+
+yaw_from_ned = yaw_to_ned
+
+
+def _lag_step(
+    x: float, x_cmd: float, dt_s: float, tau_s: float, rate_max: float
+) -> tuple[float, float]:
+    """One scalar lag step -> (new value, integral over the step)."""
+    vec, integ = _lag_step_vec((x,), (x_cmd,), dt_s, tau_s, rate_max)
+    return vec[0], integ[0]
+
+
+def _lag_step_vec(
+    x: tuple[float, ...],
+    x_cmd: tuple[float, ...],
+    dt_s: float,
+    tau_s: float,
+    rate_max: float,
+) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """First-order lag with a rate limit on the vector norm -> (new value, integral).
+
+    Unlimited: exact solution x_cmd + (x - x_cmd) e^(-dt/tau) and its exact integral.
+    Limited: constant rate over the step (trapezoidal integral, exact for that case).
+    """
+    err = tuple(c - v for v, c in zip(x, x_cmd, strict=True))
+    decay = math.exp(-dt_s / tau_s) if tau_s > 0.0 else 0.0
+    dx = tuple(e * (1.0 - decay) for e in err)
+    norm = math.sqrt(sum(d * d for d in dx))
+    limit = rate_max * dt_s
+    if norm > limit:
+        dx = tuple(d * limit / norm for d in dx)
+        new = tuple(v + d for v, d in zip(x, dx, strict=True))
+        integ = tuple(0.5 * (v + n) * dt_s for v, n in zip(x, new, strict=True))
+        return new, integ
+    new = tuple(v + d for v, d in zip(x, dx, strict=True))
+    # integral of x_cmd - err e^(-t/tau) over [0, dt]
+    integ = tuple(
+        c * dt_s - e * tau_s * (1.0 - decay) for c, e in zip(x_cmd, err, strict=True)
+    )
+    return new, integ
+
+
+def step(
+    state: VehicleState,
+    v_cmd_world_m_s: Vec3,
+    yaw_rate_cmd: float,
+    dt_s: float,
+    params: VehicleModelParams,
+) -> VehicleState:
+    """Advance the vehicle by dt_s under a world-frame velocity and yaw-rate command.
+
+    eq. 1: x' = v, m v' = f, where f / m is the velocity controller's acceleration
+    (v_cmd - v) / tau, bounded in norm by a_max. Yaw: psi' = r, r lags r_cmd by yaw_tau.
+    """
+    if not (math.isfinite(dt_s) and dt_s > 0.0):
+        raise ValueError(f"dt_s: must be finite and > 0, got {dt_s!r}")
+    _check_vec3("v_cmd_world_m_s", v_cmd_world_m_s)
+    if not math.isfinite(yaw_rate_cmd):
+        raise ValueError(f"yaw_rate_cmd: non-finite {yaw_rate_cmd!r}")
+    v_new, dx = _lag_step_vec(
+        state.velocity_m_s, v_cmd_world_m_s, dt_s, params.tau_s, params.a_max_m_s2
+    )
+    r_new, dpsi = _lag_step(
+        state.yaw_rate_rad_s, yaw_rate_cmd, dt_s, params.yaw_tau_s, params.yaw_acc_max_rad_s2
+    )
+    p = state.position_m
+    accel = tuple((n - v) / dt_s for v, n in zip(state.velocity_m_s, v_new, strict=True))
+    return VehicleState(
+        position_m=(p[0] + dx[0], p[1] + dx[1], p[2] + dx[2]),
+        velocity_m_s=(v_new[0], v_new[1], v_new[2]),
+        yaw_rad=wrap_angle(state.yaw_rad + dpsi),
+        yaw_rate_rad_s=r_new,
+        accel_m_s2=(accel[0], accel[1], accel[2]),
+    )
+
+
+def tilt_from_accel(accel_world_m_s2: Vec3, yaw_rad: float, g_m_s2: float = 9.80665) -> Vec3:
+    """Attitude (roll, pitch, yaw) in FLU that a multirotor needs for a horizontal acceleration.
+
+    Pitch is positive nose-down in FLU (rotation about +y left), so accelerating forward
+    gives a positive pitch; accelerating left gives a negative roll.
+    """
+    a_f, a_l, _ = world_to_body(accel_world_m_s2, yaw_rad)
+    pitch = math.atan2(a_f, g_m_s2)
+    roll = -math.atan2(a_l, g_m_s2)
+    return (roll, pitch, yaw_rad)
