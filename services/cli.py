@@ -11,7 +11,7 @@ from collections.abc import Sequence
 #   add_arguments(parser: argparse.ArgumentParser) -> None
 #   run(args: argparse.Namespace) -> int
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "paper": ("services.paper_cli", "reproduce the paper's simulation (section II-E, Fig. 6 and 7)"),
+    "paper": ("services.paper_cli", "the paper's simulation (section II-E, Fig. 6 and 7)"),
 }
 
 

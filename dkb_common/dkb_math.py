@@ -1,0 +1,326 @@
+"""The dynamic kinesthetic boundary: eq. 4-7 of the paper and the strict projection.
+
+paper mode: eq. 5-7 verbatim, lambda taken along the one bearing concerned.
+strict mode: the admissible velocities are
+    C = { v : |v| <= v_max,  <v, n_j> <= b_j = v_max (lambda_j - d_sf) / d_th  for all j },
+with n_j the bearings of the locally nearest returns (Segment.local_minima). The set point is
+the Euclidean projection of k1 f_user onto C; the servo reference is k2 times the projection of
+the vehicle velocity onto C (the god-object). This keeps inequality (11) of Lemma 2.1 at the
+nearest obstacle point whatever the approach direction.
+
+Unobserved bearings (both modes): the speed along a bearing that no sensor observes is at most
+params.unobserved_limit_m_s (0 for "blocked", unlimited for "free").
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import numpy.typing as npt
+
+from dkb_common.field import RangeField
+from dkb_common.params import DKBParams
+
+FloatArray = npt.NDArray[np.float64]
+Vec = tuple[float, float, float]
+Row = tuple[float, float, float, float]
+
+_FEAS_TOL = 1e-9
+_ETA_ZERO: Vec = (1.0, 0.0, 0.0)  # eta(0, 0): the paper's bearing of a zero vector
+
+
+# -- eq. 4 ----------------------------------------------------------------------------------
+
+
+def eta(theta: float, phi: float) -> FloatArray:
+    """Eq. 4: unit bearing for azimuth theta and elevation phi (radians, body frame)."""
+    ct, st, cp, sp = math.cos(theta), math.sin(theta), math.cos(phi), math.sin(phi)
+    return np.array([ct * cp, st * cp, sp])
+
+
+def bearing_angles(v: npt.ArrayLike) -> tuple[float, float]:
+    """Inverse of eq. 4: (theta, phi) of a vector; (0, 0) for a zero vector, as in the paper."""
+    x, y, z = _vec3(v, "v")
+    r = math.sqrt(x * x + y * y + z * z)
+    if r == 0.0:
+        return 0.0, 0.0
+    return math.atan2(y, x), math.asin(max(-1.0, min(1.0, z / r)))
+
+
+def _vec3(v: npt.ArrayLike, name: str) -> Vec:
+    a = v if isinstance(v, np.ndarray) else np.asarray(v, dtype=np.float64)
+    if a.shape != (3,):
+        raise ValueError(f"{name}: expected a 3-vector, got shape {a.shape}")
+    if a.dtype != np.float64:
+        try:
+            a = a.astype(np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{name}: expected numbers, got {a.tolist()}") from exc
+    x, y, z = a.tolist()
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        raise ValueError(f"{name}: must be finite, got {[x, y, z]}")
+    return x, y, z
+
+
+def _unit(v: Vec) -> tuple[Vec, float]:
+    r = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    if r == 0.0:
+        return _ETA_ZERO, 0.0
+    return (v[0] / r, v[1] / r, v[2] / r), r
+
+
+# -- eq. 5 ----------------------------------------------------------------------------------
+
+
+def _lambda_or_policy(field: RangeField, e: Vec, params: DKBParams) -> float:
+    lam = field.lambda_along(np.array(e))
+    if math.isnan(lam):  # unobserved: the policy's equivalent range
+        limit = params.unobserved_limit_m_s
+        if math.isinf(limit):
+            return math.inf
+        return params.d_sf + params.d_th * limit / params.v_max
+    return lam
+
+
+def boundary(field: RangeField, bearing: npt.ArrayLike, params: DKBParams) -> float:
+    """Eq. 5: beta along a unit bearing (joystick units, k2 * m/s); negative inside d_sf."""
+    e, r = _unit(_vec3(bearing, "bearing"))
+    if r == 0.0:
+        raise ValueError("bearing: must be a non-zero vector")
+    lam = _lambda_or_policy(field, e, params)
+    return params.k2 * params.speed_limit(lam)
+
+
+# -- eq. 6 and 7 ----------------------------------------------------------------------------
+
+
+def _paper_limit(u: Vec, field: RangeField, params: DKBParams) -> Vec:
+    """Eq. 7 (and eq. 6 up to the factor k2): u if |u| <= beta/k2, else beta/k2 along u."""
+    e, r = _unit(u)
+    limit = params.speed_limit(_lambda_or_policy(field, e, params))
+    if r <= limit:
+        return u
+    return (limit * e[0], limit * e[1], limit * e[2])
+
+
+def _strict_limit(u: Vec, field: RangeField, params: DKBParams) -> Vec:
+    cons = field.constraints(
+        v_max=params.v_max, d_sf=params.d_sf, d_th=params.d_th, window_rad=params.minima_window_rad
+    )
+    v = project(u, cons.rows, params.v_max)
+    limit = params.unobserved_limit_m_s
+    if not math.isinf(limit):
+        e, r = _unit(v)
+        if r > limit and not field.observes(e):
+            s = limit / r
+            v = (v[0] * s, v[1] * s, v[2] * s)
+    return v
+
+
+def command_velocity(f_user: npt.ArrayLike, field: RangeField, params: DKBParams) -> FloatArray:
+    """Eq. 7 in paper mode; in strict mode the projection of k1 f_user onto C (m/s, body frame)."""
+    f = _vec3(f_user, "f_user")
+    u = (params.k1 * f[0], params.k1 * f[1], params.k1 * f[2])
+    if params.mode == "paper":
+        return np.array(_paper_limit(u, field, params))
+    return np.array(_strict_limit(u, field, params))
+
+
+def servo_reference(v: npt.ArrayLike, field: RangeField, params: DKBParams) -> FloatArray:
+    """Eq. 6 in paper mode; in strict mode k2 times the projection of v onto C (joystick, m)."""
+    w = _limited_velocity(_vec3(v, "v"), field, params)
+    k2 = params.k2
+    return np.array([k2 * w[0], k2 * w[1], k2 * w[2]])
+
+
+def _limited_velocity(v: Vec, field: RangeField, params: DKBParams) -> Vec:
+    if params.mode == "paper":
+        return _paper_limit(v, field, params)
+    return _strict_limit(v, field, params)
+
+
+# -- projection onto C ----------------------------------------------------------------------
+
+
+def _dot(a: Sequence[float], b: Sequence[float]) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a: Sequence[float], b: Sequence[float]) -> Vec:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _candidates(u: Vec, active: Sequence[Row], v_max: float) -> list[Vec]:
+    """Projections of u onto the face where `active` planes (and maybe the sphere) hold."""
+    out: list[Vec] = []
+    vm2 = v_max * v_max
+    k = len(active)
+    if k == 0:
+        out.append(u)
+        _, r = _unit(u)
+        if r > 0.0:
+            s = v_max / r
+            out.append((u[0] * s, u[1] * s, u[2] * s))
+        return out
+    if k == 1:
+        n, b = active[0][:3], active[0][3]
+        t = _dot(n, u) - b
+        out.append((u[0] - t * n[0], u[1] - t * n[1], u[2] - t * n[2]))
+        if abs(b) <= v_max:  # circle: plane n.v = b on the sphere |v| = v_max
+            un = _dot(n, u)
+            w = (u[0] - un * n[0], u[1] - un * n[1], u[2] - un * n[2])
+            w_unit, wr = _unit(w)
+            if wr == 0.0:  # u along n: any circle point is nearest; take one
+                a = (1.0, 0.0, 0.0) if abs(n[0]) < 0.9 else (0.0, 1.0, 0.0)
+                w_unit, _ = _unit(_cross(n, a))
+            rad = math.sqrt(max(vm2 - b * b, 0.0))
+            out.append(
+                (
+                    b * n[0] + rad * w_unit[0],
+                    b * n[1] + rad * w_unit[1],
+                    b * n[2] + rad * w_unit[2],
+                )
+            )
+        return out
+    if k == 2:
+        n1, b1 = active[0][:3], active[0][3]
+        n2, b2 = active[1][:3], active[1][3]
+        d, dr = _unit(_cross(n1, n2))
+        if dr < 1e-9:
+            return out
+        c = _dot(n1, n2)
+        det = 1.0 - c * c
+        alpha = (b1 - c * b2) / det
+        beta = (b2 - c * b1) / det
+        p = (
+            alpha * n1[0] + beta * n2[0],
+            alpha * n1[1] + beta * n2[1],
+            alpha * n1[2] + beta * n2[2],
+        )
+        t = _dot((u[0] - p[0], u[1] - p[1], u[2] - p[2]), d)
+        out.append((p[0] + t * d[0], p[1] + t * d[1], p[2] + t * d[2]))
+        p2 = _dot(p, p)
+        if p2 <= vm2:
+            s = math.sqrt(vm2 - p2)
+            for sign in (1.0, -1.0):
+                out.append((p[0] + sign * s * d[0], p[1] + sign * s * d[1], p[2] + sign * s * d[2]))
+        return out
+    # k == 3: the vertex of three planes
+    n1, n2, n3 = active[0][:3], active[1][:3], active[2][:3]
+    c23 = _cross(n2, n3)
+    det = _dot(n1, c23)
+    if abs(det) < 1e-9:
+        return out
+    c31, c12 = _cross(n3, n1), _cross(n1, n2)
+    b1, b2, b3 = active[0][3], active[1][3], active[2][3]
+    out.append(
+        (
+            (b1 * c23[0] + b2 * c31[0] + b3 * c12[0]) / det,
+            (b1 * c23[1] + b2 * c31[1] + b3 * c12[1]) / det,
+            (b1 * c23[2] + b2 * c31[2] + b3 * c12[2]) / det,
+        )
+    )
+    return out
+
+
+def _feasible(v: Vec, rows: Sequence[Row], v_max: float, tol: float) -> bool:
+    x, y, z = v
+    if x * x + y * y + z * z > v_max * v_max * (1.0 + 1e-12) + tol:
+        return False
+    for r in rows:
+        if r[0] * x + r[1] * y + r[2] * z - r[3] > tol:
+            return False
+    return True
+
+
+_SUBSETS: dict[int, list[tuple[int, ...]]] = {}
+
+
+def _subsets_with_last(m: int) -> list[tuple[int, ...]]:
+    """Active sets of at most 3 working constraints that contain the newest one (index m-1)."""
+    cached = _SUBSETS.get(m)
+    if cached is None:
+        last = m - 1
+        cached = [(last,)]
+        cached += [(i, last) for i in range(last)]
+        cached += [(i, j, last) for i in range(last) for j in range(i + 1, last)]
+        _SUBSETS[m] = cached
+    return cached
+
+
+def _project_working(u: Vec, working: Sequence[Row], v_max: float) -> Vec | None:
+    """Projection of u onto { |v| <= v_max } and the `working` half-spaces, the newest active.
+
+    The previous projection violated the newest constraint, so the new one lies on its plane.
+    """
+    best: Vec | None = None
+    best_d = math.inf
+    ux, uy, uz = u
+    for subset in _subsets_with_last(len(working)):
+        active = [working[i] for i in subset] if len(subset) > 1 else working[-1:]
+        for cand in _candidates(u, active, v_max):
+            dx, dy, dz = cand[0] - ux, cand[1] - uy, cand[2] - uz
+            d = dx * dx + dy * dy + dz * dz
+            if d < best_d and _feasible(cand, working, v_max, _FEAS_TOL):
+                best, best_d = cand, d
+    return best
+
+
+def _project_feasible(u: Vec, rows: Sequence[Row], v_max: float) -> Vec | None:
+    """Exact projection onto C, or None if C is empty.
+
+    Working-set method: project onto the ball and the constraints met so far; add the most
+    violated remaining constraint until none is violated. A projection onto a relaxation that
+    satisfies every constraint is the projection onto C.
+    """
+    r2 = u[0] * u[0] + u[1] * u[1] + u[2] * u[2]
+    if r2 > v_max * v_max:
+        s = v_max / math.sqrt(r2)
+        v: Vec | None = (u[0] * s, u[1] * s, u[2] * s)
+    else:
+        v = u
+    working: list[Row] = []
+    while v is not None:
+        worst, worst_viol = -1, _FEAS_TOL
+        for i, r in enumerate(rows):
+            viol = r[0] * v[0] + r[1] * v[1] + r[2] * v[2] - r[3]
+            if viol > worst_viol:
+                worst, worst_viol = i, viol
+        if worst < 0:
+            return v
+        working.append(rows[worst])
+        v = _project_working(u, working, v_max)
+    return None
+
+
+def project(u: npt.ArrayLike | Vec, rows: Sequence[Row], v_max: float) -> Vec:
+    """Euclidean projection of u onto C = { |v| <= v_max, <v, n_j> <= b_j }.
+
+    Where C is empty (inside d_sf on opposite sides), every bound is relaxed by the smallest
+    common slack s >= 0 that makes the set non-empty, and u is projected onto that set: the
+    velocity within v_max that least violates the worst constraint (it backs away from the
+    nearer obstacle and balances between them). Never NaN, never an exception.
+    """
+    a = np.asarray(u, dtype=np.float64).reshape(3)
+    uu: Vec = (float(a[0]), float(a[1]), float(a[2]))
+    v = _project_feasible(uu, rows, v_max)
+    if v is not None:
+        return v
+    lo, hi = 0.0, max(0.0, *(-r[3] for r in rows))  # with slack hi, v = 0 is feasible
+    best: Vec = (0.0, 0.0, 0.0)
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        relaxed = [(r[0], r[1], r[2], r[3] + mid) for r in rows]
+        cand = _project_feasible(uu, relaxed, v_max)
+        if cand is None:
+            lo = mid
+        else:
+            hi, best = mid, cand
+        if hi - lo < 1e-9:
+            break
+    if hi > 0.0 and best == (0.0, 0.0, 0.0):
+        relaxed = [(r[0], r[1], r[2], r[3] + hi) for r in rows]
+        best = _project_feasible(uu, relaxed, v_max) or best
+    return best
