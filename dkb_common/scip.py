@@ -1,0 +1,840 @@
+"""Hokuyo SCIP 2.0: checksums, value codecs, reply framing, sensor parameters, emulator.
+
+Pure code: no sockets, no threads; time is an argument (`now_ns`). The byte formats follow
+the fact sheet in shared/refs/scip2.md (section numbers below refer to it).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Final
+
+import numpy as np
+import numpy.typing as npt
+
+LF: Final = b"\n"
+CR: Final = b"\r"
+DATA_LINE_CHARS: Final = 64  # data blocks are cut into lines of 64 chars (sec. 3)
+TIMER_BITS: Final = 24
+TIMER_WRAP_MS: Final = 1 << TIMER_BITS  # sensor timer wraps every 2^24 ms
+TAG_MAX_CHARS: Final = 16
+TAG_CHARS: Final = frozenset(
+    b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789 ._+@"
+)
+MAX_COMMAND_CHARS: Final = 64  # longer command lines are refused with 0D
+
+# Error codes sent instead of a distance (UTM-30LX table 4, used by dkb's simulated UST).
+CODE_NO_OBJECT: Final = 1  # no object in range -> inf
+CODE_TOO_NEAR: Final = 2
+CODE_MEASUREMENT_ERROR: Final = 3
+NO_OBJECT_CODES: Final = (CODE_NO_OBJECT,)
+
+_PRINTABLE = bytes(range(0x20, 0x7F))
+_ALLOWED_REPLY_BYTES = _PRINTABLE + b"\n\r"
+
+
+class ScipError(ValueError):
+    """A SCIP byte stream, reply or command that is malformed; the message says where."""
+
+
+class ScipStatusError(ScipError):
+    """The sensor answered a command with an error status."""
+
+    def __init__(self, command: str, status: str) -> None:
+        super().__init__(f"command {command!r} refused with status {status!r}")
+        self.command = command
+        self.status = status
+
+
+# ---------------------------------------------------------------------------------------------
+# Checksums and value encodings (sec. 2, 3)
+
+
+def checksum(data: bytes) -> bytes:
+    """The one-char sum: (sum of bytes & 0x3F) + 0x30."""
+    return bytes(((sum(data) & 0x3F) + 0x30,))
+
+
+def encode_value(value: int, width: int) -> bytes:
+    """Encode a non-negative int in `width` chars of 6 bits each (big-endian, +0x30)."""
+    if width not in (2, 3, 4):
+        raise ValueError(f"width must be 2, 3 or 4, got {width}")
+    if not 0 <= value < 1 << (6 * width):
+        raise ValueError(f"value {value} does not fit in {width} chars")
+    return bytes(((value >> (6 * (width - 1 - i))) & 0x3F) + 0x30 for i in range(width))
+
+
+def decode_value(chars: bytes) -> int:
+    """Decode one 2/3/4-char encoded value."""
+    value = 0
+    for i, c in enumerate(chars):
+        if not 0x30 <= c <= 0x6F:
+            raise ScipError(f"char {i + 1}: byte 0x{c:02x} is not a SCIP value char ('0'..'o')")
+        value = (value << 6) | (c - 0x30)
+    return value
+
+
+def encode_array(values: npt.ArrayLike, width: int) -> bytes:
+    """Encode an int array into one block of `width`-char values; values are clipped to fit."""
+    if width not in (2, 3, 4):
+        raise ValueError(f"width must be 2, 3 or 4, got {width}")
+    v = np.clip(np.asarray(values, dtype=np.int64).ravel(), 0, (1 << (6 * width)) - 1)
+    shifts = np.arange(width - 1, -1, -1, dtype=np.int64) * 6
+    chars = ((v[:, None] >> shifts[None, :]) & 0x3F) + 0x30
+    return chars.astype(np.uint8).tobytes()
+
+
+def decode_array(block: bytes, width: int) -> npt.NDArray[np.int64]:
+    """Decode a concatenated block of `width`-char values (vectorised)."""
+    if width not in (2, 3, 4):
+        raise ValueError(f"width must be 2, 3 or 4, got {width}")
+    if len(block) % width:
+        raise ScipError(f"data block of {len(block)} chars is not a multiple of {width}")
+    raw = np.frombuffer(block, dtype=np.uint8)
+    bad = np.flatnonzero((raw < 0x30) | (raw > 0x6F))
+    if bad.size:
+        i = int(bad[0])
+        raise ScipError(f"data char {i + 1}: byte 0x{raw[i]:02x} is not a SCIP value char")
+    digits = (raw.astype(np.int64) - 0x30).reshape(-1, width)
+    shifts = np.arange(width - 1, -1, -1, dtype=np.int64) * 6
+    out: npt.NDArray[np.int64] = (digits << shifts[None, :]).sum(axis=1)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Line and frame builders (sec. 2)
+
+
+def status_line(status: str) -> bytes:
+    """`00` -> b'00P\\n'."""
+    s = status.encode("ascii")
+    if len(s) != 2:
+        raise ValueError(f"status must be 2 chars, got {status!r}")
+    return s + checksum(s) + LF
+
+
+def sum_line(content: bytes) -> bytes:
+    """A payload line: content, its sum, LF."""
+    return content + checksum(content) + LF
+
+
+def kv_line(key: str, value: str) -> bytes:
+    """A VV/PP/II line `KEY:VALUE;S`; the sum covers `KEY:VALUE` only."""
+    kv = f"{key}:{value}".encode("ascii")
+    return kv + b";" + checksum(kv) + LF
+
+
+def data_lines(block: bytes) -> bytes:
+    """Cut a data block into 64-char lines, each with its sum and LF."""
+    return b"".join(
+        sum_line(block[i : i + DATA_LINE_CHARS]) for i in range(0, len(block), DATA_LINE_CHARS)
+    )
+
+
+def build_reply(echo: bytes, status: str, body: bytes = b"") -> bytes:
+    """Echo LF, status line, body (payload lines, already summed), empty line."""
+    return echo + LF + status_line(status) + body + LF
+
+
+@dataclass(frozen=True, kw_only=True)
+class ScipReply:
+    """One parsed reply or scan frame; payload lines are stripped of their sums."""
+
+    echo: str
+    status: str
+    lines: tuple[bytes, ...]
+
+    def data_block(self, first_line: int = 0) -> bytes:
+        """Payload lines from `first_line` on, concatenated (values may straddle lines)."""
+        return b"".join(self.lines[first_line:])
+
+
+def _locate(data: bytes, index: int) -> tuple[int, int]:
+    """1-based (line, char) of byte `index` in `data`."""
+    line = data.count(LF, 0, index) + 1
+    start = data.rfind(LF, 0, index) + 1
+    return line, index - start + 1
+
+
+def _strip_sum(line: bytes, line_no: int) -> bytes:
+    """Verify a payload line's sum; accept `KEY:VALUE;S` (sum without ';') and plain data+sum."""
+    if len(line) < 2:
+        raise ScipError(f"line {line_no}: {len(line)} char(s), too short for data plus sum")
+    got = line[-1:]
+    if checksum(line[:-1]) == got:
+        return line[:-1]
+    if line[-2:-1] == b";" and checksum(line[:-2]) == got:
+        return line[:-2]
+    raise ScipError(
+        f"line {line_no}, char {len(line)}: checksum mismatch: expected "
+        f"{checksum(line[:-1]).decode()!r}, got {got.decode('latin-1')!r}"
+    )
+
+
+def parse_reply(data: bytes) -> ScipReply:
+    """Parse one complete reply (echo, status, payload lines, empty line); verify every sum."""
+    if not data:
+        raise ScipError("empty reply")
+    bad = data.translate(None, _ALLOWED_REPLY_BYTES)
+    if bad:
+        i = data.index(bad[0])
+        line, char = _locate(data, i)
+        raise ScipError(f"line {line}, char {char}: byte 0x{bad[0]:02x} is not printable ASCII")
+    data = data.replace(b"\r\n", LF).replace(CR, LF)
+    if not data.endswith(b"\n\n"):
+        raise ScipError("truncated reply: it does not end with an empty line")
+    lines = data[:-2].split(LF)
+    for n, ln in enumerate(lines, start=1):
+        if not ln:
+            what = " (echo)" if n == 1 else ""
+            raise ScipError(f"line {n}{what}: empty line inside a reply")
+    if len(lines) < 2:
+        raise ScipError("truncated reply: line 2 (status) missing")
+    st = lines[1]
+    if len(st) == 3:
+        if checksum(st[:2]) != st[2:]:
+            raise ScipError(
+                f"line 2 (status), char 3: checksum mismatch: expected "
+                f"{checksum(st[:2]).decode()!r}, got {st[2:].decode()!r}"
+            )
+        status = st[:2].decode("ascii")
+    elif len(st) == 1:  # SCIP1.1-style one-char status (e.g. the answer to SCIP2.0)
+        status = st.decode("ascii")
+    else:
+        raise ScipError(f"line 2 (status): expected 2 chars plus sum, got {len(st)} chars")
+    payload = tuple(_strip_sum(ln, n) for n, ln in enumerate(lines[2:], start=3))
+    return ScipReply(echo=lines[0].decode("ascii"), status=status, lines=payload)
+
+
+def parse_kv_lines(lines: Iterable[bytes]) -> dict[str, str]:
+    """`KEY:VALUE` payload lines (sums stripped) -> dict; a trailing ';' is dropped."""
+    out: dict[str, str] = {}
+    for n, ln in enumerate(lines, start=3):
+        text = ln.decode("ascii")
+        if text.endswith(";"):
+            text = text[:-1]
+        key, sep, value = text.partition(":")
+        if not sep or not key:
+            raise ScipError(f"line {n}: {text!r} is not KEY:VALUE")
+        out[key] = value
+    return out
+
+
+class FrameSplitter:
+    """Cut a received byte stream into frames at empty lines (the resync point)."""
+
+    def __init__(self, *, max_frame_bytes: int = 65536) -> None:
+        self._buf = bytearray()
+        self._max = max_frame_bytes
+        self.dropped_bytes = 0
+
+    def feed(self, data: bytes) -> list[bytes]:
+        """Add bytes; return the complete frames (each ending in two LFs) now available."""
+        if CR in data or (self._buf.endswith(CR) and data):
+            self._buf += data
+            text = bytes(self._buf).replace(b"\r\n", LF)
+            keep_cr = text.endswith(CR)  # a CR LF may be split across reads
+            text = text.replace(CR, LF)
+            if keep_cr:
+                text = text[:-1] + CR
+            self._buf = bytearray(text)
+        else:
+            self._buf += data
+        frames: list[bytes] = []
+        while True:
+            start = 0
+            while start < len(self._buf) and self._buf[start] == 0x0A:
+                start += 1  # empty lines between frames carry nothing
+            end = self._buf.find(b"\n\n", start)
+            if end < 0:
+                del self._buf[:start]
+                break
+            frames.append(bytes(self._buf[start : end + 2]))
+            del self._buf[: end + 2]
+        if len(self._buf) > self._max:
+            self.dropped_bytes += len(self._buf)
+            self._buf.clear()
+        return frames
+
+    def clear(self) -> None:
+        """Drop buffered partial data."""
+        self._buf.clear()
+
+
+# ---------------------------------------------------------------------------------------------
+# Sensor parameters and geometry (sec. 6)
+
+_PP_KEYS: Final = ("MODL", "DMIN", "DMAX", "ARES", "AMIN", "AMAX", "AFRT", "SCAN")
+
+
+@dataclass(frozen=True, kw_only=True)
+class SensorParams:
+    """The PP parameters of a scanner: range limits in mm, step geometry, motor speed."""
+
+    model: str
+    dmin_mm: int
+    dmax_mm: int
+    ares: int  # steps per full turn
+    amin: int  # first measured step
+    amax: int  # last measured step
+    afrt: int  # step pointing to the front
+    scan_rpm: int
+
+    def __post_init__(self) -> None:
+        if not self.model or not self.model.isascii() or not self.model.isprintable():
+            raise ValueError(f"model must be non-empty printable ASCII, got {self.model!r}")
+        for name in ("dmin_mm", "dmax_mm", "ares", "amin", "amax", "afrt", "scan_rpm"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"{name} must be a non-negative int, got {v!r}")
+        if self.dmax_mm <= self.dmin_mm:
+            raise ValueError(f"dmax_mm {self.dmax_mm} must exceed dmin_mm {self.dmin_mm}")
+        if self.ares == 0:
+            raise ValueError("ares must be positive")
+        if not self.amin <= self.amax:
+            raise ValueError(f"amin {self.amin} must not exceed amax {self.amax}")
+        if not self.amin <= self.afrt <= self.amax:
+            raise ValueError(f"afrt {self.afrt} must lie in amin..amax")
+        if self.scan_rpm == 0:
+            raise ValueError("scan_rpm must be positive")
+
+    @property
+    def n_steps(self) -> int:
+        """Steps 0..AMAX (the emulator's scan source covers all of them)."""
+        return self.amax + 1
+
+    @property
+    def angle_increment_rad(self) -> float:
+        return 2.0 * math.pi / self.ares
+
+    def scan_period_ns(self) -> float:
+        """60/SCAN s in ns (float; use `scan_start_ns` for exact scan times)."""
+        return 60e9 / self.scan_rpm
+
+    def angle_of_step(self, step: float) -> float:
+        """(s - AFRT) * 2 pi / ARES: counter-clockwise from above, 0 = front."""
+        return (step - self.afrt) * 2.0 * math.pi / self.ares
+
+    def step_angles_rad(self, start: int, end: int, cluster: int = 1) -> npt.NDArray[np.float64]:
+        """Angles of data index i = step start + i*cluster, for a start..end request."""
+        c = max(1, cluster)
+        steps = np.arange(start, end + 1, c, dtype=np.float64)
+        out: npt.NDArray[np.float64] = (steps - self.afrt) * (2.0 * math.pi / self.ares)
+        return out
+
+    def step_of_angle(self, angle_rad: float) -> int:
+        """Nearest step to an angle, clipped to AMIN..AMAX."""
+        s = round(angle_rad * self.ares / (2.0 * math.pi)) + self.afrt
+        return int(min(max(s, self.amin), self.amax))
+
+    def pp_items(self) -> list[tuple[str, str]]:
+        """(key, value) pairs in PP order."""
+        vals = (self.model, self.dmin_mm, self.dmax_mm, self.ares, self.amin, self.amax,
+                self.afrt, self.scan_rpm)
+        return [(k, str(v)) for k, v in zip(_PP_KEYS, vals, strict=True)]
+
+    def to_pp_text(self) -> str:
+        """The eight PP payload lines `KEY:VALUE;S`, LF-terminated."""
+        return b"".join(kv_line(k, v) for k, v in self.pp_items()).decode("ascii")
+
+    @classmethod
+    def from_pp(cls, items: Mapping[str, str]) -> SensorParams:
+        """Build from PP key/value pairs; unknown keys are ignored, MODL is optional."""
+        missing = [k for k in _PP_KEYS[1:] if k not in items]
+        if missing:
+            raise ScipError(f"PP reply lacks {', '.join(missing)}")
+        ints: dict[str, int] = {}
+        for key, name in zip(_PP_KEYS[1:], ("dmin_mm", "dmax_mm", "ares", "amin", "amax",
+                                             "afrt", "scan_rpm"), strict=True):
+            text = items[key].strip()
+            if not text.isdigit():
+                raise ScipError(f"PP {key}: {items[key]!r} is not a non-negative integer")
+            ints[name] = int(text)
+        try:
+            return cls(model=items.get("MODL", "unknown") or "unknown", **ints)
+        except ValueError as e:
+            raise ScipError(f"PP values inconsistent: {e}") from e
+
+    @classmethod
+    def from_pp_text(cls, text: str) -> SensorParams:
+        """Parse PP lines `KEY:VALUE;S` (sum verified) or plain `KEY:VALUE`."""
+        items: dict[str, str] = {}
+        for n, raw in enumerate(text.splitlines(), start=1):
+            line = raw.encode("ascii", errors="replace")
+            if not line:
+                continue
+            if len(line) >= 2 and line[-2:-1] == b";":
+                if checksum(line[:-2]) != line[-1:]:
+                    raise ScipError(f"PP line {n}: checksum mismatch in {raw!r}")
+                line = line[:-2]
+            items.update(parse_kv_lines([line]))
+        return cls.from_pp(items)
+
+    def scan_start_ns(self, boot_ns: int, k: int) -> int:
+        """Exact start time (step 0) of scan number k since boot."""
+        return boot_ns + (k * 60_000_000_000) // self.scan_rpm
+
+
+# dkb's simulated laser: UST-style, 270 deg at 0.25 deg, 4 m, 35 Hz (the paper's Hokuyo).
+DKB_SIM_LASER: Final = SensorParams(
+    model="UST-10LX-DKB-SIM", dmin_mm=20, dmax_mm=4000, ares=1440, amin=0, amax=1080,
+    afrt=540, scan_rpm=2100,
+)
+# UTM-30LX-EW (fact sheet sec. 6), 40 Hz.
+UTM_30LX_EW: Final = SensorParams(
+    model="UTM-30LX-EW", dmin_mm=23, dmax_mm=60000, ares=1440, amin=0, amax=1080, afrt=540,
+    scan_rpm=2400,
+)
+
+
+def mm_to_m(
+    values_mm: npt.ArrayLike,
+    *,
+    dmin_mm: int,
+    dmax_mm: int,
+    no_object_codes: Sequence[int] = NO_OBJECT_CODES,
+) -> npt.NDArray[np.float64]:
+    """Distances in mm -> metres: >= DMAX or a no-object code -> inf, other < DMIN -> nan."""
+    mm = np.asarray(values_mm, dtype=np.int64)
+    out = mm.astype(np.float64) / 1000.0
+    out[mm < dmin_mm] = np.nan
+    out[(mm >= dmax_mm) | np.isin(mm, np.asarray(no_object_codes, dtype=np.int64))] = np.inf
+    return out
+
+
+def m_to_mm_codes(
+    ranges_m: npt.ArrayLike, *, dmin_mm: int, dmax_mm: int
+) -> npt.NDArray[np.int64]:
+    """Metres -> what the sensor sends: inf/beyond DMAX -> 1, too near -> 2, nan/negative -> 3."""
+    r = np.asarray(ranges_m, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        mm = np.where(np.isfinite(r), np.round(r * 1000.0), 0.0)
+        out = np.clip(mm, 0, 1 << 24).astype(np.int64)
+        out[(r * 1000.0 >= dmax_mm) | (r == np.inf)] = CODE_NO_OBJECT
+        out[np.isfinite(r) & (r >= 0) & (mm < dmin_mm)] = CODE_TOO_NEAR
+        out[np.isnan(r) | (r < 0)] = CODE_MEASUREMENT_ERROR
+    return out
+
+
+def cluster_min(values: npt.NDArray[np.int64], cluster: int, dmin_mm: int) -> npt.NDArray[np.int64]:
+    """Group `cluster` steps: the minimum valid (>= DMIN) value, else the smallest code."""
+    c = max(1, cluster)
+    if c == 1:
+        return values
+    n = -(-values.size // c)
+    padded = np.full(n * c, -1, dtype=np.int64)
+    padded[: values.size] = values
+    groups = padded.reshape(n, c)
+    big = np.iinfo(np.int64).max
+    valid = np.where(groups >= dmin_mm, groups, big).min(axis=1)
+    codes = np.where((groups >= 0) & (groups < dmin_mm), groups, big).min(axis=1)
+    out: npt.NDArray[np.int64] = np.where(valid < big, valid, codes)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Commands (sec. 4) and clock mapping (sec. 5)
+
+
+@dataclass(frozen=True, kw_only=True)
+class StreamRequest:
+    """An MD/MS (or GD/GS) request as it appears on the wire."""
+
+    command: str  # "MD", "MS", "GD", "GS"
+    start_step: int
+    end_step: int
+    cluster: int
+    interval: int = 0
+    count: int = 0  # MD/MS: scans requested (0 = until QT) or, in frames, scans remaining
+    tag: str = ""
+
+    @property
+    def width(self) -> int:
+        return 2 if self.command[1] == "S" else 3
+
+    @property
+    def n_values(self) -> int:
+        return -(-(self.end_step - self.start_step + 1) // max(1, self.cluster))
+
+    def line(self) -> str:
+        """The command line without terminator."""
+        s = f"{self.command}{self.start_step:04d}{self.end_step:04d}{self.cluster:02d}"
+        if self.command[0] == "M":
+            s += f"{self.interval:01d}{self.count:02d}"
+        return s + (f";{self.tag}" if self.tag else "")
+
+    def prefix(self) -> str:
+        """The part of the echo that does not change between scan frames."""
+        return self.line()[:13] if self.command[0] == "M" else self.line()[:12]
+
+
+def parse_stream_echo(echo: str) -> StreamRequest:
+    """Parse an MD/MS/GD/GS echo line (e.g. `MD0044072501003;tag`)."""
+    body, _, tag = echo.partition(";")
+    cmd = body[:2]
+    n = 13 if cmd in ("MD", "MS") else 10 if cmd in ("GD", "GS") else -1
+    if n < 0:
+        raise ScipError(f"echo {echo!r} is not an MD/MS/GD/GS command")
+    args = body[2:]
+    if len(args) != n or not args.isdigit():
+        raise ScipError(f"echo {echo!r}: expected {n} digits after {cmd}")
+    return StreamRequest(
+        command=cmd, start_step=int(args[0:4]), end_step=int(args[4:8]),
+        cluster=int(args[8:10]),
+        interval=int(args[10:11]) if n == 13 else 0,
+        count=int(args[11:13]) if n == 13 else 0, tag=tag,
+    )
+
+
+def unwrap_timer(previous_ms: int | None, raw_ms: int) -> int:
+    """Unwrap a 24-bit sensor time against the previous unwrapped value (nearest wrap)."""
+    if previous_ms is None:
+        return raw_ms
+    delta = (raw_ms - previous_ms) % TIMER_WRAP_MS
+    if delta >= TIMER_WRAP_MS // 2:
+        delta -= TIMER_WRAP_MS
+    return previous_ms + delta
+
+
+@dataclass(frozen=True, kw_only=True)
+class ClockSample:
+    """One TM1 exchange: host time before sending, sensor timer, host time after reading."""
+
+    send_ns: int
+    sensor_ms: int
+    receive_ns: int
+
+    @property
+    def rtt_ns(self) -> int:
+        return self.receive_ns - self.send_ns
+
+
+@dataclass(frozen=True, kw_only=True)
+class ClockMap:
+    """Sensor ms (unwrapped) -> host ns: host = host_ref_ns + (sensor - sensor_ref_ms) ms."""
+
+    sensor_ref_ms: int
+    host_ref_ns: int
+    rtt_ns: int
+
+    def host_ns(self, sensor_ms_unwrapped: float) -> int:
+        return self.host_ref_ns + round((sensor_ms_unwrapped - self.sensor_ref_ms) * 1_000_000)
+
+
+def estimate_clock(samples: Sequence[ClockSample]) -> ClockMap:
+    """Minimum-RTT sample: the timer was read at the midpoint; +0.5 ms centres its 1 ms tick."""
+    if not samples:
+        raise ValueError("samples must not be empty")
+    best = min(samples, key=lambda s: s.rtt_ns)
+    mid = best.send_ns + best.rtt_ns // 2
+    return ClockMap(sensor_ref_ms=best.sensor_ms, host_ref_ns=mid - 500_000, rtt_ns=best.rtt_ns)
+
+
+# ---------------------------------------------------------------------------------------------
+# Emulator (the sensor side)
+
+ScanSource = Callable[[int], npt.NDArray[Any]]
+
+
+@dataclass
+class _Stream:
+    req: StreamRequest
+    next_k: int  # index of the next scan to send
+    remaining: int | None  # None = until QT
+
+
+def _sanitize(line: bytes) -> bytes:
+    return bytes(c if 0x20 <= c < 0x7F else 0x3F for c in line[:MAX_COMMAND_CHARS])
+
+
+@dataclass(frozen=True, kw_only=True)
+class DeviceInfo:
+    """VV fields of the emulated sensor."""
+
+    vendor: str = "Hokuyo Automatic Co.,Ltd."
+    firmware: str = "1.0.0(dkb emulator)"
+    protocol: str = "SCIP 2.0"
+    serial_number: str = "H0000001"
+
+
+@dataclass
+class ScipDevice:
+    """SCIP 2.0 sensor state machine: `feed` commands in, `poll` for due scan frames."""
+
+    params: SensorParams
+    scan_source: ScanSource
+    boot_ns: int = 0
+    clock_offset_ms: int = 0  # sensor timer at boot
+    clock_skew_ppm: float = 0.0  # sensor timer runs (1 + skew) times as fast as the host
+    info: DeviceInfo = field(default_factory=DeviceInfo)
+    max_backlog_scans: int = 8  # a late poll sends at most this many old frames
+
+    def __post_init__(self) -> None:
+        self._inbuf = bytearray()
+        self._overflow = False
+        self._after_cr = False
+        self._laser_on = False
+        self._adjust = False
+        self._stream: _Stream | None = None
+        self._timer_zero_ns = self.boot_ns
+        self._timer_base_ms = self.clock_offset_ms
+        scan_ns = 60e9 / self.params.scan_rpm
+        self._sweep_ns = int(scan_ns * self.params.n_steps / self.params.ares)
+
+    # -- public state ------------------------------------------------------------------------
+
+    @property
+    def laser_on(self) -> bool:
+        return self._laser_on
+
+    @property
+    def streaming(self) -> bool:
+        return self._stream is not None
+
+    @property
+    def adjust_mode(self) -> bool:
+        return self._adjust
+
+    def timer_ms(self, now_ns: int) -> int:
+        """The 24-bit sensor timer at host time `now_ns`."""
+        elapsed = (now_ns - self._timer_zero_ns) * (1.0 + self.clock_skew_ppm * 1e-6)
+        return (self._timer_base_ms + math.floor(elapsed / 1e6)) % TIMER_WRAP_MS
+
+    def scan_start_ns(self, k: int) -> int:
+        return self.params.scan_start_ns(self.boot_ns, k)
+
+    def scan_done_ns(self, k: int) -> int:
+        """When scan k has swept its last step and its frame can be sent."""
+        return self.scan_start_ns(k) + self._sweep_ns
+
+    def next_due_ns(self) -> int | None:
+        """Host time of the next frame `poll` will emit, or None when idle."""
+        return None if self._stream is None else self.scan_done_ns(self._stream.next_k)
+
+    def disconnect(self) -> None:
+        """Client gone: stream stops, laser off, adjust mode left, partial input dropped."""
+        self._stream = None
+        self._laser_on = False
+        self._adjust = False
+        self._inbuf.clear()
+        self._overflow = False
+        self._after_cr = False
+
+    # -- byte interface ----------------------------------------------------------------------
+
+    def feed(self, data: bytes, now_ns: int) -> bytes:
+        """Take host bytes; return the replies to every complete command line."""
+        out: list[bytes] = []
+        for b in data:
+            if b == 0x0A and self._after_cr:  # CR LF is one terminator
+                self._after_cr = False
+                continue
+            self._after_cr = b == 0x0D
+            if b in (0x0A, 0x0D):
+                line = bytes(self._inbuf)
+                overflow = self._overflow
+                self._inbuf.clear()
+                self._overflow = False
+                out.append(self._command(line, overflow, now_ns))
+            elif len(self._inbuf) < MAX_COMMAND_CHARS:
+                self._inbuf.append(b)
+            else:
+                self._overflow = True
+        return b"".join(out)
+
+    def poll(self, now_ns: int) -> bytes:
+        """Scan frames of the running MD/MS whose scans have completed by `now_ns`."""
+        out: list[bytes] = []
+        st = self._stream
+        while st is not None and self.scan_done_ns(st.next_k) <= now_ns:
+            step = st.req.interval + 1
+            due = 1 + (now_ns - self.scan_done_ns(st.next_k)) * self.params.scan_rpm // (
+                60_000_000_000 * step
+            )
+            if due > self.max_backlog_scans:
+                st.next_k += int(due - self.max_backlog_scans) * step
+            k = st.next_k
+            st.next_k += step
+            if st.remaining is not None:
+                st.remaining -= 1
+                count = st.remaining
+            else:
+                count = 0
+            echo = StreamRequest(
+                command=st.req.command, start_step=st.req.start_step, end_step=st.req.end_step,
+                cluster=st.req.cluster, interval=st.req.interval, count=count, tag=st.req.tag,
+            ).line()
+            out.append(build_reply(echo.encode("ascii"), "99", self._scan_body(st.req, k)))
+            if st.remaining == 0:
+                self._stream = None
+                self._laser_on = False
+                st = None
+        return b"".join(out)
+
+    # -- commands ----------------------------------------------------------------------------
+
+    def _scan_body(self, req: StreamRequest, k: int) -> bytes:
+        t = self.scan_start_ns(k)
+        values = np.asarray(self.scan_source(t))
+        if values.shape != (self.params.n_steps,):
+            raise ValueError(
+                f"scan_source returned shape {values.shape}, expected ({self.params.n_steps},)"
+            )
+        sel = values.astype(np.int64)[req.start_step : req.end_step + 1]
+        sel = cluster_min(sel, req.cluster, self.params.dmin_mm)
+        ts = sum_line(encode_value(self.timer_ms(t), 4))
+        return ts + data_lines(encode_array(sel, req.width))
+
+    def _command(self, line: bytes, overflow: bool, now_ns: int) -> bytes:
+        if not line and not overflow:
+            return b""  # bare LF: nothing to answer
+        if overflow or line.translate(None, _PRINTABLE):
+            return build_reply(_sanitize(line), "0D" if overflow else "0E")
+        echo = line
+        body, sep, tag = line.partition(b";")
+        if sep:
+            if len(tag) > TAG_MAX_CHARS:
+                return build_reply(echo, "0G")
+            if any(c not in TAG_CHARS for c in tag):
+                return build_reply(echo, "0H")
+        text = body.decode("ascii")
+        name, args = text[:2], text[2:]
+        if self._adjust and name != "TM":
+            return build_reply(echo, "0E")  # adjust mode refuses everything but TM
+        handler = self._HANDLERS.get(name)
+        if handler is None or text == "SCIP2.0":
+            return build_reply(echo, "0E")
+        return handler(self, echo, args, tag.decode("ascii"), now_ns)
+
+    def _no_args(self, echo: bytes, args: str) -> bytes | None:
+        return build_reply(echo, "0D") if args else None
+
+    def _vv(self, echo: bytes, args: str, tag: str, now_ns: int) -> bytes:
+        i = self.info
+        return self._no_args(echo, args) or build_reply(echo, "00", b"".join((
+            kv_line("VEND", i.vendor), kv_line("PROD", self.params.model),
+            kv_line("FIRM", i.firmware), kv_line("PROT", i.protocol),
+            kv_line("SERI", i.serial_number),
+        )))
+
+    def _pp(self, echo: bytes, args: str, tag: str, now_ns: int) -> bytes:
+        body = b"".join(kv_line(k, v) for k, v in self.params.pp_items())
+        return self._no_args(echo, args) or build_reply(echo, "00", body)
+
+    def _ii(self, echo: bytes, args: str, tag: str, now_ns: int) -> bytes:
+        mode = "Continuous" if self._stream else "Idle"
+        return self._no_args(echo, args) or build_reply(echo, "00", b"".join((
+            kv_line("MODL", self.params.model),
+            kv_line("LASR", "ON" if self._laser_on else "OFF"),
+            kv_line("SCSP", f"Initial({self.params.scan_rpm}[rpm])"),
+            kv_line("MESM", f"{mode} measurement"),
+            kv_line("SBPS", "Ethernet 100 [Mbps]"),
+            kv_line("TIME", encode_value(self.timer_ms(now_ns), 4).decode("ascii")),
+            kv_line("STAT", "sensor is working normally"),
+        )))
+
+    def _bm(self, echo: bytes, args: str, tag: str, now_ns: int) -> bytes:
+        if args:
+            return build_reply(echo, "0D")
+        if self._laser_on:
+            return build_reply(echo, "02")
+        self._laser_on = True
+        return build_reply(echo, "00")
+
+    def _qt(self, echo: bytes, args: str, tag: str, now_ns: int) -> bytes:
+        if args:
+            return build_reply(echo, "0D")
+        self._stream = None
+        self._laser_on = False
+        return build_reply(echo, "00")
+
+    def _rs(self, echo: bytes, args: str, tag: str, now_ns: int) -> bytes:
+        if args:
+            return build_reply(echo, "0D")
+        self._stream = None
+        self._laser_on = False
+        self._timer_zero_ns = now_ns  # timer reset to 0
+        self._timer_base_ms = 0
+        return build_reply(echo, "00")
+
+    def _tm(self, echo: bytes, args: str, tag: str, now_ns: int) -> bytes:
+        if not args:
+            return build_reply(echo, "0C")
+        if len(args) > 1:
+            return build_reply(echo, "0D")
+        if args == "0":
+            if self._adjust:
+                return build_reply(echo, "02")
+            self._adjust = True
+            self._stream = None
+            self._laser_on = False
+            return build_reply(echo, "00")
+        if args == "1":
+            if not self._adjust:
+                return build_reply(echo, "04")
+            return build_reply(echo, "00", sum_line(encode_value(self.timer_ms(now_ns), 4)))
+        if args == "2":
+            if not self._adjust:
+                return build_reply(echo, "03")
+            self._adjust = False
+            return build_reply(echo, "00")
+        return build_reply(echo, "01")
+
+    def _range_status(self, args: str) -> str | None:
+        """01..05 checks shared by GD/GS/MD/MS (start, end, cluster)."""
+        for i, code in ((0, "01"), (4, "02"), (8, "03")):
+            if not args[i : i + (2 if i == 8 else 4)].isdigit():
+                return code
+        start, end = int(args[0:4]), int(args[4:8])
+        if end > self.params.amax:
+            return "04"
+        if start > end:
+            return "05"
+        return None
+
+    def _gd(self, echo: bytes, args: str, tag: str, now_ns: int) -> bytes:
+        if len(args) < 10:
+            return build_reply(echo, "0C")
+        if len(args) > 10:
+            return build_reply(echo, "0D")
+        status = self._range_status(args)
+        if status:
+            return build_reply(echo, status)
+        if not self._laser_on:
+            return build_reply(echo, "10")
+        req = StreamRequest(command=echo[:2].decode(), start_step=int(args[0:4]),
+                            end_step=int(args[4:8]), cluster=int(args[8:10]))
+        # the last scan completed by now (a real sensor waits for the next one)
+        p = self.params
+        k = max(0, (now_ns - self.boot_ns - self._sweep_ns) * p.scan_rpm // 60_000_000_000)
+        return build_reply(echo, "00", self._scan_body(req, int(k)))
+
+    def _md(self, echo: bytes, args: str, tag: str, now_ns: int) -> bytes:
+        if len(args) < 13:
+            return build_reply(echo, "0C")
+        if len(args) > 13:
+            return build_reply(echo, "0D")
+        status = self._range_status(args)
+        if status:
+            return build_reply(echo, status)
+        if not args[10:11].isdigit():
+            return build_reply(echo, "06")
+        if not args[11:13].isdigit():
+            return build_reply(echo, "07")
+        req = StreamRequest(
+            command=echo[:2].decode(), start_step=int(args[0:4]), end_step=int(args[4:8]),
+            cluster=int(args[8:10]), interval=int(args[10:11]), count=int(args[11:13]), tag=tag,
+        )
+        # first frame: the first scan that starts after the command arrived
+        k0 = -((self.boot_ns - now_ns) * self.params.scan_rpm // 60_000_000_000)
+        self._stream = _Stream(req=req, next_k=max(0, int(k0)),
+                               remaining=req.count if req.count else None)
+        self._laser_on = True
+        return build_reply(echo, "00")
+
+    _HANDLERS: ClassVar[dict[str, Callable[[ScipDevice, bytes, str, str, int], bytes]]] = {
+        "VV": _vv, "PP": _pp, "II": _ii, "BM": _bm, "QT": _qt, "RS": _rs, "RT": _rs,
+        "TM": _tm, "GD": _gd, "GS": _gd, "MD": _md, "MS": _md,
+    }

@@ -1,0 +1,395 @@
+"""SCIP 2.0 client driver for Hokuyo laser scanners over TCP or a serial line."""
+
+from __future__ import annotations
+
+import math
+import socket
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from dkb_common.scip import (
+    ClockMap,
+    ClockSample,
+    FrameSplitter,
+    ScipError,
+    ScipReply,
+    ScipStatusError,
+    SensorParams,
+    StreamRequest,
+    decode_array,
+    decode_value,
+    estimate_clock,
+    mm_to_m,
+    parse_kv_lines,
+    parse_reply,
+    parse_stream_echo,
+    unwrap_timer,
+)
+
+Clock = Callable[[], int]
+DEFAULT_TCP_PORT = 10940
+
+
+class Transport(Protocol):
+    """A byte pipe to the sensor."""
+
+    def write(self, data: bytes) -> None: ...
+
+    def read(self, timeout_s: float) -> bytes:
+        """Some bytes, or b'' after `timeout_s` without any; raises ConnectionError on EOF."""
+        ...
+
+    def reset_input(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class TcpTransport:
+    """TCP, as on UST and UTM-30LX-EW models (port 10940)."""
+
+    def __init__(self, host: str, port: int, timeout_s: float) -> None:
+        self._sock = socket.create_connection((host, port), timeout=timeout_s)
+        self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+    def write(self, data: bytes) -> None:
+        self._sock.sendall(data)
+
+    def read(self, timeout_s: float) -> bytes:
+        self._sock.settimeout(max(timeout_s, 1e-4))
+        try:
+            data = self._sock.recv(65536)
+        except TimeoutError:
+            return b""
+        if not data:
+            raise ConnectionError("sensor closed the connection")
+        return data
+
+    def reset_input(self) -> None:
+        pass  # stale data is drained by reading replies up to the expected echo
+
+    def close(self) -> None:
+        self._sock.close()
+
+
+class SerialTransport:
+    """USB CDC-ACM or RS-232C (8N1), as on URG-04LX and UTM-30LX."""
+
+    def __init__(self, path: str, baudrate: int, timeout_s: float) -> None:
+        import serial  # pyserial; imported here so TCP users do not need it loaded
+
+        self._ser = serial.Serial(path, baudrate=baudrate, timeout=timeout_s)
+
+    def write(self, data: bytes) -> None:
+        self._ser.write(data)
+        self._ser.flush()
+
+    def read(self, timeout_s: float) -> bytes:
+        self._ser.timeout = max(timeout_s, 1e-4)
+        data: bytes = self._ser.read(max(1, self._ser.in_waiting))
+        return data
+
+    def reset_input(self) -> None:
+        self._ser.reset_input_buffer()
+
+    def close(self) -> None:
+        self._ser.close()
+
+
+@dataclass(frozen=True, kw_only=True)
+class ScipScan:
+    """One scan: host-clock measurement time (step 0), geometry, ranges in metres."""
+
+    stamp_ns: int  # measurement time of step 0 on the host clock
+    sensor_time_ms: int  # 24-bit sensor timer as sent
+    receive_ns: int  # host time the frame was read
+    angle_min_rad: float
+    angle_increment_rad: float
+    ranges_m: npt.NDArray[np.float64]  # inf = no return within range, nan = invalid reading
+    start_step: int
+    cluster: int
+    remaining: int  # the frame's remaining-scan count (0 for an unbounded stream)
+
+
+def _parse_target(target: str) -> tuple[str, str, int]:
+    """'tcp://host:port', 'host[:port]', 'serial:///dev/x' or '/dev/x' -> (kind, where, port)."""
+    if target.startswith("serial://"):
+        return "serial", target[len("serial://") :], 0
+    if target.startswith("/") or target.upper().startswith("COM"):
+        return "serial", target, 0
+    rest = target.removeprefix("tcp://")
+    host, sep, port = rest.rpartition(":")
+    if sep and port.isdigit() and "]" not in port:
+        return "tcp", host.strip("[]"), int(port)
+    return "tcp", rest.strip("[]"), DEFAULT_TCP_PORT
+
+
+class ScipClient:
+    """Client for a SCIP 2.0 sensor: parameters, clock sync, MD streaming with resync."""
+
+    def __init__(
+        self,
+        target: str,
+        *,
+        baudrate: int = 115200,
+        timeout_s: float = 1.0,
+        clock: Clock = time.monotonic_ns,
+    ) -> None:
+        if not timeout_s > 0:
+            raise ValueError(f"timeout_s must be positive, got {timeout_s}")
+        self.target = target
+        self.baudrate = baudrate
+        self.timeout_s = timeout_s
+        self.clock = clock
+        self.errors = 0  # frames dropped for bad checksums, garbage or wrong format
+        self.sensor_params: SensorParams | None = None
+        self.clock_map: ClockMap | None = None
+        self._transport: Transport | None = None
+        self._splitter = FrameSplitter()
+        self._frames: list[tuple[bytes, int]] = []
+        self._stream: StreamRequest | None = None
+        self._last_sensor_ms: int | None = None
+        self._passive_offset_ns: int | None = None
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def connect(self) -> None:
+        """Open the transport and bring the sensor to a known idle state (QT, drained)."""
+        if self._transport is not None:
+            return
+        kind, where, port = _parse_target(self.target)
+        if kind == "tcp":
+            self._transport = TcpTransport(where, port, self.timeout_s)
+        else:
+            self._transport = SerialTransport(where, self.baudrate, self.timeout_s)
+        self._transport.reset_input()
+        try:
+            self._command("QT")
+        except ScipStatusError as e:
+            if e.status != "0E":
+                raise
+            self._command("TM2")  # left in time-adjust mode by an earlier client
+            self._command("QT")
+
+    def close(self) -> None:
+        """Stop a running stream (best effort) and close the transport."""
+        if self._transport is None:
+            return
+        try:
+            if self._stream is not None:
+                self.stop()
+        except (ScipError, OSError, TimeoutError):
+            pass  # closing anyway
+        finally:
+            self._transport.close()
+            self._transport = None
+            self._stream = None
+            self._splitter.clear()
+            self._frames.clear()
+
+    def __enter__(self) -> ScipClient:
+        self.connect()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    # -- frame I/O ---------------------------------------------------------------------------
+
+    def _io(self) -> Transport:
+        if self._transport is None:
+            raise ConnectionError("not connected; call connect() first")
+        return self._transport
+
+    def _send(self, line: str) -> None:
+        self._io().write(line.encode("ascii") + b"\n")
+
+    def _next_frame(self, deadline_ns: int) -> tuple[ScipReply, int] | None:
+        """The next well-formed frame and its receive time; bad frames are counted and skipped."""
+        while True:
+            while self._frames:
+                raw, t = self._frames.pop(0)
+                try:
+                    return parse_reply(raw), t
+                except ScipError:
+                    self.errors += 1  # resync: the next frame starts after this empty line
+            remaining_s = (deadline_ns - self.clock()) / 1e9
+            if remaining_s <= 0:
+                return None
+            data = self._io().read(remaining_s)
+            if data:
+                t = self.clock()
+                dropped = self._splitter.dropped_bytes
+                self._frames.extend((f, t) for f in self._splitter.feed(data))
+                if self._splitter.dropped_bytes != dropped:
+                    self.errors += 1
+
+    def _command(self, line: str, timeout_s: float | None = None) -> ScipReply:
+        """Send one command; skip other frames until its echo; raise on an error status."""
+        self._send(line)
+        deadline = self.clock() + round((timeout_s or self.timeout_s) * 1e9)
+        while True:
+            got = self._next_frame(deadline)
+            if got is None:
+                raise TimeoutError(f"no reply to {line!r} within {timeout_s or self.timeout_s} s")
+            reply, _ = got
+            if reply.echo != line:
+                continue  # a scan frame of a stream, or a stale reply
+            if reply.status not in ("00", "02") or (reply.status == "02" and line != "BM"):
+                raise ScipStatusError(line, reply.status)
+            return reply
+
+    # -- commands ----------------------------------------------------------------------------
+
+    def version(self) -> dict[str, str]:
+        """VV: VEND, PROD, FIRM, PROT, SERI."""
+        return parse_kv_lines(self._command("VV").lines)
+
+    def params(self) -> SensorParams:
+        """PP, parsed and cached in `sensor_params`."""
+        self.sensor_params = SensorParams.from_pp(parse_kv_lines(self._command("PP").lines))
+        return self.sensor_params
+
+    def state(self) -> dict[str, str]:
+        """II: MODL, LASR, SCSP, MESM, SBPS, TIME, STAT."""
+        return parse_kv_lines(self._command("II").lines)
+
+    def laser_on(self) -> None:
+        """BM (status 02 'already on' is accepted)."""
+        self._command("BM")
+
+    def sync_clock(self, samples: int = 10, clock: Clock | None = None) -> ClockMap:
+        """TM0, `samples` x TM1, TM2: map sensor ms to host ns with the minimum-RTT sample."""
+        if samples < 1:
+            raise ValueError(f"samples must be >= 1, got {samples}")
+        if self._stream is not None:
+            raise ScipError("sync_clock needs an idle sensor; call stop() first")
+        clk = clock or self.clock
+        taken: list[ClockSample] = []
+        self._command("TM0")
+        try:
+            for _ in range(samples):
+                t0 = clk()
+                reply = self._command("TM1")
+                t1 = clk()
+                if len(reply.lines) != 1 or len(reply.lines[0]) != 4:
+                    raise ScipError(f"TM1 reply line 3: expected 4 timer chars, {reply.lines!r}")
+                taken.append(ClockSample(send_ns=t0, sensor_ms=decode_value(reply.lines[0]),
+                                         receive_ns=t1))
+        finally:
+            self._command("TM2")
+        self.clock_map = estimate_clock(taken)
+        self._last_sensor_ms = self.clock_map.sensor_ref_ms
+        self._passive_offset_ns = None
+        return self.clock_map
+
+    def start_stream(
+        self,
+        start_step: int | None = None,
+        end_step: int | None = None,
+        cluster: int = 1,
+        *,
+        interval: int = 0,
+        count: int = 0,
+        two_char: bool = False,
+        tag: str = "",
+    ) -> StreamRequest:
+        """MD (or MS with `two_char`) over start..end steps; defaults AMIN..AMAX, unbounded."""
+        p = self.sensor_params or self.params()
+        req = StreamRequest(
+            command="MS" if two_char else "MD",
+            start_step=p.amin if start_step is None else start_step,
+            end_step=p.amax if end_step is None else end_step,
+            cluster=cluster, interval=interval, count=count, tag=tag,
+        )
+        if not 0 <= req.start_step <= req.end_step <= p.amax:
+            raise ValueError(f"steps {req.start_step}..{req.end_step} not within 0..{p.amax}")
+        if not 0 <= cluster <= 99 or not 0 <= interval <= 9 or not 0 <= count <= 99:
+            raise ValueError("cluster 0..99, interval 0..9 and count 0..99 are required")
+        if self._stream is not None:
+            self.stop()  # a second MD while streaming is not reliable on every sensor
+        self._command(req.line())
+        self._stream = req
+        return req
+
+    def read_scan(self, timeout_s: float | None = None) -> ScipScan:
+        """The next scan frame of the running stream; bad frames are counted and skipped."""
+        req = self._stream
+        p = self.sensor_params
+        if req is None or p is None:
+            raise ScipError("no stream running; call start_stream() first")
+        deadline = self.clock() + round((timeout_s or self.timeout_s) * 1e9)
+        while True:
+            got = self._next_frame(deadline)
+            if got is None:
+                raise TimeoutError(f"no scan within {timeout_s or self.timeout_s} s")
+            reply, receive_ns = got
+            if not reply.echo.startswith(req.prefix()):
+                continue  # another command's reply
+            if reply.status == "00":
+                continue  # a late ack
+            if reply.status == "0M":
+                self.errors += 1  # unstable; the sensor keeps streaming
+                continue
+            if reply.status != "99":
+                self._stream = None
+                raise ScipStatusError(req.line(), reply.status)
+            try:
+                scan = self._decode_scan(reply, req, p, receive_ns)
+            except ScipError:
+                self.errors += 1
+                continue
+            if req.count and scan.remaining == 0:
+                self._stream = None  # the sensor is idle after the last requested scan
+            return scan
+
+    def _decode_scan(
+        self, reply: ScipReply, req: StreamRequest, p: SensorParams, receive_ns: int
+    ) -> ScipScan:
+        echo = parse_stream_echo(reply.echo)
+        if echo.tag != req.tag:
+            raise ScipError(f"frame tag {echo.tag!r} differs from {req.tag!r}")
+        if not reply.lines or len(reply.lines[0]) != 4:
+            raise ScipError("line 3 (time stamp): expected 4 chars")
+        raw_ms = decode_value(reply.lines[0])
+        mm = decode_array(reply.data_block(1), req.width)
+        if mm.size != req.n_values:
+            raise ScipError(f"frame holds {mm.size} values, expected {req.n_values}")
+        unwrapped = unwrap_timer(self._last_sensor_ms, raw_ms)
+        self._last_sensor_ms = unwrapped
+        if self.clock_map is not None:
+            stamp = self.clock_map.host_ns(unwrapped + 0.5)
+        else:
+            # passive mapping: the smallest receive - sensor difference seen so far
+            off = receive_ns - unwrapped * 1_000_000
+            if self._passive_offset_ns is None or off < self._passive_offset_ns:
+                self._passive_offset_ns = off
+            stamp = self._passive_offset_ns + unwrapped * 1_000_000
+        ranges = mm_to_m(mm, dmin_mm=p.dmin_mm, dmax_mm=p.dmax_mm)
+        ranges.flags.writeable = False
+        c = max(1, req.cluster)
+        return ScipScan(
+            stamp_ns=stamp, sensor_time_ms=raw_ms, receive_ns=receive_ns,
+            angle_min_rad=p.angle_of_step(req.start_step),
+            angle_increment_rad=c * 2.0 * math.pi / p.ares,
+            ranges_m=ranges, start_step=req.start_step, cluster=c, remaining=echo.count,
+        )
+
+    def stop(self) -> None:
+        """QT; scan frames still arriving before the QT reply are discarded."""
+        self._stream = None
+        self._command("QT")
+
+    @property
+    def streaming(self) -> bool:
+        return self._stream is not None
