@@ -599,8 +599,9 @@ class ScipDevice:
 
     def timer_ms(self, now_ns: int) -> int:
         """The 24-bit sensor timer at host time `now_ns`."""
-        elapsed = (now_ns - self._timer_zero_ns) * (1.0 + self.clock_skew_ppm * 1e-6)
-        return (self._timer_base_ms + math.floor(elapsed / 1e6)) % TIMER_WRAP_MS
+        dt = now_ns - self._timer_zero_ns
+        elapsed_ns = dt + round(dt * self.clock_skew_ppm / 1e6)
+        return (self._timer_base_ms + elapsed_ns // 1_000_000) % TIMER_WRAP_MS
 
     def scan_start_ns(self, k: int) -> int:
         return self.params.scan_start_ns(self.boot_ns, k)
