@@ -1,0 +1,765 @@
+"""Message types and their validating msgpack codec.
+
+Every message is a frozen keyword-only dataclass whose fields carry a `Spec`; the same specs
+normalise and validate values in `__post_init__` and convert them to and from the wire.
+
+Wire form: a msgpack map `{"v": SCHEMA_VERSION, "type": <class name>, "msg": {field: value}}`.
+Arrays travel as `{"dtype": "<f4", "shape": [N], "data": <little-endian bytes>}`. A range field
+segment (Boundary.segments) is one of three dataclasses, `PlanarSegment`, `GridSegment`,
+`RaySegment`, told apart on the wire by their `kind` entry.
+
+Conventions: body frame FLU, world frame NWU, SI units; `stamp_ns` is the source host's
+monotonic clock (int ns) when the data was measured; `seq` increases per source.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+import types
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, TypeVar
+
+import msgpack
+import numpy as np
+import numpy.typing as npt
+
+SCHEMA_VERSION = 1
+
+MAX_ARRAY_ELEMENTS = 1 << 20  # bounds memory taken by one decoded array
+MAX_LIST_LEN = 4096
+MAX_STR_LEN = 256
+MAX_MAP_LEN = 256
+MAX_INT = (1 << 63) - 1
+ORTHONORMAL_TOL = 1e-6
+UNIT_VECTOR_TOL = 1e-3  # float32 directions
+
+ID_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")  # usable as one key chunk
+SOURCE_RE = re.compile(r"[A-Za-z0-9_.:/\-]{1,128}")
+
+F32 = npt.NDArray[np.float32]
+F64 = npt.NDArray[np.float64]
+
+
+class DecodeError(ValueError):
+    """Bytes that are not a valid message; the text names the field path."""
+
+
+def _tname(value: object) -> str:
+    return type(value).__name__
+
+
+def _short(value: object, limit: int = 60) -> str:
+    """repr() cut to `limit` characters, so hostile input cannot flood error messages."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+# --------------------------------------------------------------------------- specs
+
+
+class Spec:
+    """How one field is normalised (`check`) and moved to and from msgpack."""
+
+    def check(self, value: Any, path: str) -> Any:
+        raise NotImplementedError
+
+    def to_wire(self, value: Any) -> Any:
+        return value
+
+    def from_wire(self, obj: Any, path: str) -> Any:
+        return obj
+
+
+@dataclass(frozen=True)
+class Int(Spec):
+    lo: int = 0
+    hi: int = MAX_INT
+
+    def check(self, value: Any, path: str) -> int:
+        if isinstance(value, bool) or not isinstance(value, int | np.integer):
+            raise ValueError(f"{path}: expected int, got {_tname(value)}")
+        v = int(value)
+        if not self.lo <= v <= self.hi:
+            raise ValueError(f"{path}: {v} out of range [{self.lo}, {self.hi}]")
+        return v
+
+
+@dataclass(frozen=True)
+class Float(Spec):
+    lo: float = -math.inf
+    hi: float = math.inf
+    allow_inf: bool = False  # +inf only
+
+    def check(self, value: Any, path: str) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+            raise ValueError(f"{path}: expected float, got {_tname(value)}")
+        v = float(value)
+        if math.isnan(v) or (math.isinf(v) and not (self.allow_inf and v > 0)):
+            raise ValueError(f"{path}: non-finite value {v}")
+        if not self.lo <= v <= self.hi:
+            raise ValueError(f"{path}: {v} out of range [{self.lo}, {self.hi}]")
+        return v
+
+
+@dataclass(frozen=True)
+class Bool(Spec):
+    def check(self, value: Any, path: str) -> bool:
+        if not isinstance(value, bool | np.bool_):
+            raise ValueError(f"{path}: expected bool, got {_tname(value)}")
+        return bool(value)
+
+
+@dataclass(frozen=True)
+class Str(Spec):
+    pattern: re.Pattern[str] | None = None
+    choices: tuple[str, ...] = ()
+    max_len: int = MAX_STR_LEN
+
+    def check(self, value: Any, path: str) -> str:
+        if not isinstance(value, str):
+            raise ValueError(f"{path}: expected str, got {_tname(value)}")
+        if len(value) > self.max_len:
+            raise ValueError(f"{path}: longer than {self.max_len} characters")
+        if self.choices and value not in self.choices:
+            raise ValueError(f"{path}: {_short(value)} not one of {', '.join(self.choices)}")
+        if self.pattern is not None and not self.pattern.fullmatch(value):
+            raise ValueError(f"{path}: {_short(value)} does not match {self.pattern.pattern}")
+        return value
+
+
+ID = Str(pattern=ID_RE)
+SOURCE = Str(pattern=SOURCE_RE)
+
+
+@dataclass(frozen=True)
+class Optional(Spec):
+    inner: Spec
+
+    def check(self, value: Any, path: str) -> Any:
+        return None if value is None else self.inner.check(value, path)
+
+    def to_wire(self, value: Any) -> Any:
+        return None if value is None else self.inner.to_wire(value)
+
+    def from_wire(self, obj: Any, path: str) -> Any:
+        return None if obj is None else self.inner.from_wire(obj, path)
+
+
+@dataclass(frozen=True)
+class Array(Spec):
+    """A numpy array of one dtype; `shape` entries of None accept any length >= min_len."""
+
+    dtype: str  # little-endian numpy dtype string, e.g. "<f4"
+    shape: tuple[int | None, ...]
+    min_len: int = 1
+    ranges: bool = False  # range readings: +inf (no return) and NaN (invalid) allowed, >= 0
+    lo: float = -math.inf
+    hi: float = math.inf
+
+    @property
+    def kind_name(self) -> str:
+        return {"<f4": "float32", "<f8": "float64"}[self.dtype]
+
+    def check(self, value: Any, path: str) -> npt.NDArray[Any]:
+        native = np.dtype(self.dtype).newbyteorder("=")
+        if isinstance(value, np.ndarray):
+            if value.dtype.kind not in "fiu":
+                raise ValueError(f"{path}: expected {self.kind_name} array, got {value.dtype}")
+            src = value
+        elif isinstance(value, list | tuple):
+            try:
+                src = np.array(value, dtype=np.float64)
+            except (TypeError, ValueError, OverflowError) as e:
+                raise ValueError(f"{path}: expected {self.kind_name} array: {e}") from None
+        else:
+            raise ValueError(f"{path}: expected {self.kind_name} array, got {_tname(value)}")
+        self._check_shape(src.shape, path)
+        with np.errstate(over="ignore", invalid="ignore"):
+            arr = np.array(src, dtype=native, copy=True)
+        if src.dtype != arr.dtype and np.any(np.isfinite(src) & ~np.isfinite(arr)):
+            raise ValueError(f"{path}: value overflows {self.kind_name}")
+        self._check_values(arr, path)
+        arr.setflags(write=False)
+        return arr
+
+    def _check_shape(self, shape: tuple[int, ...], path: str) -> None:
+        want = "(" + ", ".join("N" if s is None else str(s) for s in self.shape) + ")"
+        if len(shape) != len(self.shape):
+            raise ValueError(f"{path}: expected shape {want}, got {shape}")
+        for got, exp in zip(shape, self.shape, strict=True):
+            if (exp is None and got < self.min_len) or (exp is not None and got != exp):
+                raise ValueError(f"{path}: expected shape {want}, got {shape}")
+
+    def _check_values(self, arr: npt.NDArray[Any], path: str) -> None:
+        if self.ranges:
+            if np.any(np.isneginf(arr)):
+                raise ValueError(f"{path}: -inf range")
+            finite = arr[np.isfinite(arr)]
+            if finite.size and float(finite.min()) < 0.0:
+                raise ValueError(f"{path}: negative range {float(finite.min())}")
+            return
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{path}: non-finite value")
+        if arr.size and (float(arr.min()) < self.lo or float(arr.max()) > self.hi):
+            raise ValueError(f"{path}: value out of range [{self.lo}, {self.hi}]")
+
+    def to_wire(self, value: Any) -> Any:
+        arr = np.ascontiguousarray(value, dtype=np.dtype(self.dtype))
+        return {"dtype": self.dtype, "shape": list(arr.shape), "data": arr.tobytes()}
+
+    def from_wire(self, obj: Any, path: str) -> Any:
+        want = f"expected {self.kind_name} array"
+        if not isinstance(obj, dict) or set(obj) != {"dtype", "shape", "data"}:
+            raise ValueError(f"{path}: {want} (map of dtype, shape, data)")
+        dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
+        if dtype != self.dtype:
+            raise ValueError(f"{path}: {want} ({self.dtype}), got dtype {_short(dtype)}")
+        if (
+            not isinstance(shape, list)
+            or len(shape) > 8
+            or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)
+        ):
+            raise ValueError(f"{path}: {want}, bad shape {_short(shape)}")
+        n = math.prod(shape)
+        if n > MAX_ARRAY_ELEMENTS:
+            raise ValueError(f"{path}: {n} elements exceed {MAX_ARRAY_ELEMENTS}")
+        self._check_shape(tuple(shape), path)
+        if not isinstance(data, bytes) or len(data) != n * np.dtype(self.dtype).itemsize:
+            raise ValueError(f"{path}: {want}, data length does not match shape {shape}")
+        return np.frombuffer(data, dtype=np.dtype(self.dtype)).reshape(shape)
+
+
+def vec3(lo: float = -1e7, hi: float = 1e7) -> Array:
+    return Array("<f8", (3,), lo=lo, hi=hi)
+
+
+@dataclass(frozen=True)
+class Rotation(Spec):
+    """A 3x3 float64 rotation matrix: orthonormal within ORTHONORMAL_TOL, determinant +1."""
+
+    array: Array = Array("<f8", (3, 3), lo=-1.0 - ORTHONORMAL_TOL, hi=1.0 + ORTHONORMAL_TOL)
+
+    def check(self, value: Any, path: str) -> F64:
+        r: F64 = self.array.check(value, path)
+        if float(np.max(np.abs(r.T @ r - np.eye(3)))) > ORTHONORMAL_TOL:
+            raise ValueError(f"{path}: not orthonormal within {ORTHONORMAL_TOL}")
+        if float(np.linalg.det(r)) < 0.0:
+            raise ValueError(f"{path}: determinant -1 (a reflection, not a rotation)")
+        return r
+
+    def to_wire(self, value: Any) -> Any:
+        return self.array.to_wire(value)
+
+    def from_wire(self, obj: Any, path: str) -> Any:
+        return self.array.from_wire(obj, path)
+
+
+@dataclass(frozen=True)
+class StampList(Spec):
+    """A list of [id, stamp_ns] pairs, stored as a tuple of tuples."""
+
+    max_len: int = MAX_LIST_LEN
+
+    def check(self, value: Any, path: str) -> tuple[tuple[str, int], ...]:
+        if not isinstance(value, list | tuple):
+            raise ValueError(f"{path}: expected list of [id, stamp_ns], got {_tname(value)}")
+        if len(value) > self.max_len:
+            raise ValueError(f"{path}: more than {self.max_len} entries")
+        out = []
+        for i, item in enumerate(value):
+            p = f"{path}[{i}]"
+            if not isinstance(item, list | tuple) or len(item) != 2:
+                raise ValueError(f"{p}: expected [id, stamp_ns]")
+            out.append((SOURCE.check(item[0], f"{p}[0]"), Int().check(item[1], f"{p}[1]")))
+        return tuple(out)
+
+    def to_wire(self, value: Any) -> Any:
+        return [[s, t] for s, t in value]
+
+
+@dataclass(frozen=True)
+class StrMap(Spec):
+    """A map str -> str (or str -> float|str when `numbers` is set), stored read-only."""
+
+    numbers: bool = False
+
+    def check(self, value: Any, path: str) -> Mapping[str, Any]:
+        if not isinstance(value, Mapping):
+            raise ValueError(f"{path}: expected map, got {_tname(value)}")
+        if len(value) > MAX_MAP_LEN:
+            raise ValueError(f"{path}: more than {MAX_MAP_LEN} entries")
+        out: dict[str, Any] = {}
+        for k, v in value.items():
+            key = Str(max_len=64).check(k, f"{path} key")
+            p = f"{path}[{key!r}]"
+            if isinstance(v, str):
+                out[key] = Str(max_len=1024).check(v, p)
+            elif self.numbers:
+                out[key] = Float().check(v, p)
+            else:
+                raise ValueError(f"{p}: expected str, got {_tname(v)}")
+        return types.MappingProxyType(out)
+
+    def to_wire(self, value: Any) -> Any:
+        return dict(value)
+
+
+@dataclass(frozen=True)
+class Nested(Spec):
+    """A list of nested records, each one of `classes`, told apart by `kind` if several."""
+
+    classes: tuple[type[Record], ...]
+    max_len: int = MAX_LIST_LEN
+    min_len: int = 0
+
+    def _names(self) -> str:
+        return " | ".join(c.__name__ for c in self.classes)
+
+    def check(self, value: Any, path: str) -> tuple[Record, ...]:
+        if not isinstance(value, list | tuple):
+            raise ValueError(f"{path}: expected list of {self._names()}, got {_tname(value)}")
+        if not self.min_len <= len(value) <= self.max_len:
+            raise ValueError(f"{path}: length {len(value)} not in [{self.min_len}, {self.max_len}]")
+        for i, item in enumerate(value):
+            if not isinstance(item, self.classes):
+                raise ValueError(f"{path}[{i}]: expected {self._names()}, got {_tname(item)}")
+        return tuple(value)
+
+    def to_wire(self, value: Any) -> Any:
+        return [item._to_wire() for item in value]
+
+    def from_wire(self, obj: Any, path: str) -> Any:
+        if not isinstance(obj, list):
+            raise ValueError(f"{path}: expected list of {self._names()}, got {_tname(obj)}")
+        if len(obj) > self.max_len:
+            raise ValueError(f"{path}: more than {self.max_len} entries")
+        out = []
+        by_kind = {c.KIND: c for c in self.classes}
+        for i, item in enumerate(obj):
+            p = f"{path}[{i}]"
+            cls = self.classes[0]
+            if not isinstance(item, dict):
+                raise ValueError(f"{p}: expected map, got {_tname(item)}")
+            if len(self.classes) > 1:
+                kind = item.get("kind")
+                if not isinstance(kind, str) or kind not in by_kind:
+                    raise ValueError(f"{p}.kind: expected one of {', '.join(by_kind)}")
+                cls = by_kind[kind]
+            out.append(cls._from_wire(item, p))
+        return out
+
+
+def _spec(s: Spec) -> dict[str, Spec]:
+    """Field metadata: the field is validated and converted by `s`."""
+    return {"spec": s}
+
+
+# --------------------------------------------------------------------------- records
+
+R = TypeVar("R", bound="Record")
+
+
+class Record:
+    """Base of messages and nested records: validation, equality and wire conversion."""
+
+    KIND: ClassVar[str] = ""  # the wire `kind` of a nested record, if it has one
+
+    def __post_init__(self) -> None:
+        self._normalise(type(self).__name__)
+
+    def _normalise(self, path: str) -> None:
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            value = f.metadata["spec"].check(getattr(self, f.name), f"{path}.{f.name}")
+            object.__setattr__(self, f.name, value)
+        self._check_invariants(path)
+
+    def _check_invariants(self, path: str) -> None:
+        """Cross-field checks; raise ValueError naming `path.field`."""
+
+    def _to_wire(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"kind": self.KIND} if self.KIND else {}
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            out[f.name] = f.metadata["spec"].to_wire(getattr(self, f.name))
+        return out
+
+    @classmethod
+    def _from_wire(cls: type[R], obj: Any, path: str) -> R:
+        if not isinstance(obj, dict):
+            raise ValueError(f"{path}: expected map, got {_tname(obj)}")
+        flds = dataclasses.fields(cls)  # type: ignore[arg-type]
+        names = {f.name for f in flds} | ({"kind"} if cls.KIND else set())
+        for f in flds:
+            if f.name not in obj:
+                raise ValueError(f"{path}.{f.name}: missing field")
+        extra = sorted(str(k) for k in obj if k not in names)
+        if extra:
+            raise ValueError(f"{path}.{extra[0]}: unexpected field")
+        msg = object.__new__(cls)
+        for f in flds:
+            value = f.metadata["spec"].from_wire(obj[f.name], f"{path}.{f.name}")
+            object.__setattr__(msg, f.name, value)
+        msg._normalise(path)
+        return msg
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            a, b = getattr(self, f.name), getattr(other, f.name)
+            if isinstance(a, np.ndarray):
+                if a.shape != b.shape or not np.array_equal(a, b, equal_nan=True):
+                    return False
+            elif a != b:
+                return False
+        return True
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+_ANGLE = Float(-2 * math.pi, 2 * math.pi)
+_INCREMENT = Float(-2 * math.pi, 2 * math.pi)
+_COVERAGE = Float(0.0, math.pi)
+_SPEED = Float(-100.0, 100.0)
+_RATE = Float(-100.0, 100.0)  # rad/s
+_STAMP = Int()
+_OFFSET = vec3(-100.0, 100.0)
+_DIRECTIONS = Array("<f4", (None, 3), lo=-1 - UNIT_VECTOR_TOL, hi=1 + UNIT_VECTOR_TOL)
+
+
+def _nonzero(value: float, path: str) -> None:
+    if value == 0.0:
+        raise ValueError(f"{path}: must be non-zero")
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class RangeScan(Record):
+    """One sensor's planar scan: ray i at angle_min_rad + i * angle_increment_rad (sensor frame)."""
+
+    source: str = field(metadata=_spec(SOURCE))
+    seq: int = field(metadata=_spec(Int()))
+    stamp_ns: int = field(metadata=_spec(_STAMP))
+    sensor_id: str = field(metadata=_spec(ID))
+    angle_min_rad: float = field(metadata=_spec(_ANGLE))
+    angle_increment_rad: float = field(metadata=_spec(_INCREMENT))
+    ranges_m: F32 = field(metadata=_spec(Array("<f4", (None,), ranges=True)))
+    range_max_m: float = field(metadata=_spec(Float(0.0, 1e4)))
+    coverage_rad: float = field(metadata=_spec(_COVERAGE))  # angular half-width each ray covers
+    mount_offset_m: F64 = field(metadata=_spec(_OFFSET))  # sensor origin in the body frame
+    mount_rotation: F64 = field(metadata=_spec(Rotation()))  # sensor -> body
+
+    def _check_invariants(self, path: str) -> None:
+        _nonzero(self.angle_increment_rad, f"{path}.angle_increment_rad")
+        if self.range_max_m <= 0.0:
+            raise ValueError(f"{path}.range_max_m: must be > 0")
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class VehicleState(Record):
+    """The vehicle's estimated state (world NWU, body FLU)."""
+
+    source: str = field(metadata=_spec(SOURCE))
+    seq: int = field(metadata=_spec(Int()))
+    stamp_ns: int = field(metadata=_spec(_STAMP))
+    position_world_m: F64 = field(metadata=_spec(vec3()))
+    velocity_world_m_s: F64 = field(metadata=_spec(vec3(-100.0, 100.0)))
+    velocity_body_m_s: F64 = field(metadata=_spec(vec3(-100.0, 100.0)))
+    attitude_rpy_rad: F64 = field(metadata=_spec(vec3(-2 * math.pi, 2 * math.pi)))
+    yaw_rate_rad_s: float = field(metadata=_spec(_RATE))
+    armed: bool = field(metadata=_spec(Bool()))
+    mode: str = field(metadata=_spec(Str(max_len=32)))
+    link_ok: bool = field(metadata=_spec(Bool()))
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class VelocitySetpoint(Record):
+    """A body-frame velocity and yaw-rate command for the vehicle."""
+
+    source: str = field(metadata=_spec(SOURCE))
+    seq: int = field(metadata=_spec(Int()))
+    stamp_ns: int = field(metadata=_spec(_STAMP))
+    # the sender's estimate of the vehicle clock when the set point was made
+    vehicle_stamp_ns: int = field(metadata=_spec(_STAMP))
+    vel_body_m_s: F64 = field(metadata=_spec(vec3(-100.0, 100.0)))
+    yaw_rate_rad_s: float = field(metadata=_spec(_RATE))
+    boundary_active: bool = field(metadata=_spec(Bool()))
+    # stamp of the Boundary used (0 if none)
+    boundary_stamp_ns: int = field(metadata=_spec(_STAMP))
+    input_stamps: tuple[tuple[str, int], ...] = field(metadata=_spec(StampList()))
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class PlanarSegment(Record):
+    """A planar fan of rays in the sensor's x-y plane: angle_min_rad + i * angle_increment_rad."""
+
+    KIND: ClassVar[str] = "planar"
+    rotation_body_sensor: F64 = field(metadata=_spec(Rotation()))
+    offset_body_m: F64 = field(metadata=_spec(_OFFSET))
+    coverage_rad: float = field(metadata=_spec(_COVERAGE))
+    angle_min_rad: float = field(metadata=_spec(_ANGLE))
+    angle_increment_rad: float = field(metadata=_spec(_INCREMENT))
+    ranges_m: F32 = field(metadata=_spec(Array("<f4", (None,), ranges=True)))
+
+    def _check_invariants(self, path: str) -> None:
+        _nonzero(self.angle_increment_rad, f"{path}.angle_increment_rad")
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class GridSegment(Record):
+    """An azimuth x elevation grid of rays; ranges_m[i_elevation, j_azimuth]."""
+
+    KIND: ClassVar[str] = "grid"
+    rotation_body_sensor: F64 = field(metadata=_spec(Rotation()))
+    offset_body_m: F64 = field(metadata=_spec(_OFFSET))
+    coverage_rad: float = field(metadata=_spec(_COVERAGE))
+    azimuth_min_rad: float = field(metadata=_spec(_ANGLE))
+    azimuth_increment_rad: float = field(metadata=_spec(_INCREMENT))
+    elevation_min_rad: float = field(metadata=_spec(Float(-math.pi / 2, math.pi / 2)))
+    elevation_increment_rad: float = field(metadata=_spec(Float(-math.pi, math.pi)))
+    ranges_m: F32 = field(metadata=_spec(Array("<f4", (None, None), ranges=True)))
+
+    def _check_invariants(self, path: str) -> None:
+        _nonzero(self.azimuth_increment_rad, f"{path}.azimuth_increment_rad")
+        rows = self.ranges_m.shape[0]
+        if rows > 1:
+            _nonzero(self.elevation_increment_rad, f"{path}.elevation_increment_rad")
+        last = self.elevation_min_rad + (rows - 1) * self.elevation_increment_rad
+        if abs(last) > math.pi / 2 + 1e-9:
+            raise ValueError(f"{path}.elevation_increment_rad: last row at {last} rad, beyond pi/2")
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class RaySegment(Record):
+    """Rays along explicit sensor-frame unit directions."""
+
+    KIND: ClassVar[str] = "rays"
+    rotation_body_sensor: F64 = field(metadata=_spec(Rotation()))
+    offset_body_m: F64 = field(metadata=_spec(_OFFSET))
+    coverage_rad: float = field(metadata=_spec(_COVERAGE))
+    directions: F32 = field(metadata=_spec(_DIRECTIONS))
+    ranges_m: F32 = field(metadata=_spec(Array("<f4", (None,), ranges=True)))
+
+    def _check_invariants(self, path: str) -> None:
+        norms = np.linalg.norm(self.directions.astype(np.float64), axis=1)
+        if float(np.max(np.abs(norms - 1.0))) > UNIT_VECTOR_TOL:
+            raise ValueError(f"{path}.directions: not unit vectors within {UNIT_VECTOR_TOL}")
+        if self.ranges_m.shape[0] != self.directions.shape[0]:
+            raise ValueError(
+                f"{path}.ranges_m: length {self.ranges_m.shape[0]} != "
+                f"{self.directions.shape[0]} directions"
+            )
+
+
+FieldSegment = PlanarSegment | GridSegment | RaySegment
+SEGMENT_TYPES: tuple[type[Record], ...] = (PlanarSegment, GridSegment, RaySegment)
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Boundary(Record):
+    """The range field the boundary was computed from, with its parameters and input stamps."""
+
+    source: str = field(metadata=_spec(SOURCE))
+    seq: int = field(metadata=_spec(Int()))
+    stamp_ns: int = field(metadata=_spec(_STAMP))
+    segments: tuple[FieldSegment, ...] = field(metadata=_spec(Nested(SEGMENT_TYPES, max_len=64)))
+    params: Mapping[str, float | str] = field(metadata=_spec(StrMap(numbers=True)))
+    scan_stamps: tuple[tuple[str, int], ...] = field(metadata=_spec(StampList()))
+    state_stamp_ns: int = field(metadata=_spec(_STAMP))
+    # latency compensation interval applied (t_a - t_s)
+    compensation_s: float = field(metadata=_spec(Float(0.0, 60.0)))
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class HapticState(Record):
+    """The haptic device: end effector, pilot force, servo reference and velocity set point."""
+
+    source: str = field(metadata=_spec(SOURCE))
+    seq: int = field(metadata=_spec(Int()))
+    stamp_ns: int = field(metadata=_spec(_STAMP))
+    position_m: F64 = field(metadata=_spec(vec3(-10.0, 10.0)))
+    force_n: F64 = field(metadata=_spec(vec3(-1e4, 1e4)))
+    servo_ref_m: F64 = field(metadata=_spec(vec3(-10.0, 10.0)))
+    v_ref_m_s: F64 = field(metadata=_spec(vec3(-100.0, 100.0)))
+    in_contact: bool = field(metadata=_spec(Bool()))
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class InputCounters(Record):
+    """Counters of one subscribed key, reported in ServiceStatus."""
+
+    key: str = field(metadata=_spec(Str()))
+    received: int = field(metadata=_spec(Int()))
+    invalid: int = field(metadata=_spec(Int()))
+    dropped_stale: int = field(metadata=_spec(Int()))
+    # None: nothing received yet
+    last_age_ms: float | None = field(metadata=_spec(Optional(Float(0.0, 1e12))))
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class ServiceStatus(Record):
+    """A service's health: loop rate, overruns, per-input counters and free-form notes."""
+
+    service: str = field(metadata=_spec(ID))
+    source: str = field(metadata=_spec(SOURCE))
+    seq: int = field(metadata=_spec(Int()))
+    stamp_ns: int = field(metadata=_spec(_STAMP))
+    uptime_s: float = field(metadata=_spec(Float(0.0, 1e10)))
+    loop_hz: float = field(metadata=_spec(Float(0.0, 1e6)))
+    overruns: int = field(metadata=_spec(Int()))
+    inputs: tuple[InputCounters, ...] = field(metadata=_spec(Nested((InputCounters,), max_len=256)))
+    notes: Mapping[str, str] = field(metadata=_spec(StrMap()))
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class ClockSyncRequest(Record):
+    """Client side of an NTP-style exchange; t1_ns is the client clock at sending."""
+
+    source: str = field(metadata=_spec(SOURCE))
+    seq: int = field(metadata=_spec(Int()))
+    t1_ns: int = field(metadata=_spec(_STAMP))
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class ClockSyncReply(Record):
+    """Server reply: t2_ns when the request was received, t3_ns when the reply was sent."""
+
+    source: str = field(metadata=_spec(SOURCE))
+    seq: int = field(metadata=_spec(Int()))  # the request's seq, echoed
+    t1_ns: int = field(metadata=_spec(_STAMP))
+    t2_ns: int = field(metadata=_spec(_STAMP))
+    t3_ns: int = field(metadata=_spec(_STAMP))
+
+    def _check_invariants(self, path: str) -> None:
+        if self.t3_ns < self.t2_ns:
+            raise ValueError(f"{path}.t3_ns: earlier than t2_ns")
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class SimTruth(Record):
+    """Simulator ground truth (only simulators, tests and reports read it)."""
+
+    source: str = field(metadata=_spec(SOURCE))
+    seq: int = field(metadata=_spec(Int()))
+    stamp_ns: int = field(metadata=_spec(_STAMP))
+    position_world_m: F64 = field(metadata=_spec(vec3()))
+    velocity_world_m_s: F64 = field(metadata=_spec(vec3(-100.0, 100.0)))
+    yaw_rad: float = field(metadata=_spec(_ANGLE))
+    # +inf: no obstacle in the world
+    clearance_m: float = field(metadata=_spec(Float(0.0, math.inf, allow_inf=True)))
+    collision: bool = field(metadata=_spec(Bool()))
+
+
+Message = (
+    RangeScan
+    | VehicleState
+    | VelocitySetpoint
+    | Boundary
+    | HapticState
+    | ServiceStatus
+    | ClockSyncRequest
+    | ClockSyncReply
+    | SimTruth
+)
+MESSAGE_TYPES: dict[str, type[Record]] = {
+    c.__name__: c
+    for c in (
+        RangeScan,
+        VehicleState,
+        VelocitySetpoint,
+        Boundary,
+        HapticState,
+        ServiceStatus,
+        ClockSyncRequest,
+        ClockSyncReply,
+        SimTruth,
+    )
+}
+
+M = TypeVar("M", bound=Record)
+
+
+# --------------------------------------------------------------------------- codec
+
+
+def encode(msg: Record) -> bytes:
+    """The msgpack bytes of a message (one of MESSAGE_TYPES)."""
+    name = type(msg).__name__
+    if MESSAGE_TYPES.get(name) is not type(msg):
+        raise TypeError(f"not a message type: {name}")
+    out: bytes = msgpack.packb(
+        {"v": SCHEMA_VERSION, "type": name, "msg": msg._to_wire()}, use_bin_type=True
+    )
+    return out
+
+
+def _unpack(data: bytes, what: str) -> dict[str, Any]:
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise DecodeError(f"{what}: expected bytes, got {_tname(data)}")
+    try:
+        obj = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, use_list=True)
+    except Exception as e:  # msgpack raises several unrelated types on malformed input
+        raise DecodeError(f"{what}: invalid msgpack ({type(e).__name__}: {e})") from None
+    if not isinstance(obj, dict) or set(obj) != {"v", "type", "msg"}:
+        raise DecodeError(f"{what}: expected envelope map with keys v, type, msg")
+    v = obj["v"]
+    if isinstance(v, bool) or not isinstance(v, int) or v != SCHEMA_VERSION:
+        raise DecodeError(f"{what}: schema version {_short(v)}, expected {SCHEMA_VERSION}")
+    return obj
+
+
+def decode(data: bytes, expected_type: type[M]) -> M:
+    """Decode and validate bytes as `expected_type`; anything wrong raises DecodeError."""
+    name = expected_type.__name__
+    obj = _unpack(data, name)
+    if obj["type"] != name:
+        raise DecodeError(f"{name}: message type {_short(obj['type'])}, expected {name}")
+    try:
+        return expected_type._from_wire(obj["msg"], name)
+    except DecodeError:
+        raise
+    except (ValueError, TypeError, OverflowError) as e:
+        raise DecodeError(str(e)) from None
+
+
+def decode_any(data: bytes) -> Record:
+    """Decode bytes as whichever message type they name."""
+    obj = _unpack(data, "message")
+    name = obj["type"]
+    if not isinstance(name, str) or name not in MESSAGE_TYPES:
+        raise DecodeError(f"message: unknown type {_short(name)}")
+    return decode(data, MESSAGE_TYPES[name])
+
+
+def replace(msg: M, **changes: Any) -> M:
+    """A copy of `msg` with some fields changed (validated again)."""
+    return dataclasses.replace(msg, **changes)  # type: ignore[type-var]
+
+
+__all__ = [
+    "MESSAGE_TYPES",
+    "SCHEMA_VERSION",
+    "SEGMENT_TYPES",
+    "Boundary",
+    "ClockSyncReply",
+    "ClockSyncRequest",
+    "DecodeError",
+    "FieldSegment",
+    "GridSegment",
+    "HapticState",
+    "InputCounters",
+    "Message",
+    "PlanarSegment",
+    "RangeScan",
+    "RaySegment",
+    "Record",
+    "ServiceStatus",
+    "SimTruth",
+    "VehicleState",
+    "VelocitySetpoint",
+    "decode",
+    "decode_any",
+    "encode",
+    "replace",
+]
