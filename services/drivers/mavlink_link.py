@@ -1,0 +1,554 @@
+"""Companion-computer side of the MAVLink link to a PX4 or ArduPilot flight controller.
+
+Telemetry is converted to dkb frames on arrival (world NWU, body FLU, yaw CCW about +z);
+velocity commands are body FLU and leave as SET_POSITION_TARGET_LOCAL_NED in the body frame
+the detected autopilot expects (PX4 BODY_NED = 8, ArduPilot BODY_OFFSET_NED = 9).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from types import ModuleType
+from typing import Any
+
+from dkb_common.autopilot import (
+    MAV_FRAME_BODY_NED,
+    MAV_FRAME_BODY_OFFSET_NED,
+    PX4_MODES,
+    TYPE_MASK_VEL_YAW_RATE,
+    Flavour,
+    decode_custom_mode,
+    encode_custom_mode,
+    flavour_from_autopilot_id,
+    mode_names,
+)
+from dkb_common.vehicle_model import Vec3, from_ned, to_ned, yaw_from_ned, yaw_to_ned
+
+log = logging.getLogger(__name__)
+
+Clock = Callable[[], int]
+
+MAV_COMP_ID_ONBOARD_COMPUTER = 191
+MAV_TYPE_GCS = 6
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_AUTOPILOT_INVALID = 8
+MAV_STATE_ACTIVE = 4
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_RESULT_ACCEPTED = 0
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+
+
+def load_mavutil() -> ModuleType:
+    """Import pymavlink.mavutil speaking MAVLink 2 (MAVLINK20=1 must precede the import)."""
+    os.environ["MAVLINK20"] = "1"
+    from pymavlink import mavutil
+
+    if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
+        # imported earlier without MAVLINK20: reload the dialect as MAVLink 2
+        mavutil.set_dialect("common")
+    module: ModuleType = mavutil
+    return module
+
+
+# ---------------------------------------------------------------- samples (our frames)
+
+
+@dataclass(frozen=True, kw_only=True)
+class AutopilotInfo:
+    """The flight controller as its latest HEARTBEAT describes it."""
+
+    flavour: Flavour
+    system_id: int
+    component_id: int
+    vehicle_type: int
+    base_mode: int
+    custom_mode: int
+    mode: str | None  # None: a custom mode this side does not know
+    armed: bool
+    system_status: int
+    recv_ns: int
+
+
+@dataclass(frozen=True, kw_only=True)
+class LocalPositionSample:
+    """LOCAL_POSITION_NED converted to world NWU."""
+
+    recv_ns: int
+    time_boot_ms: int
+    position_nwu_m: Vec3
+    velocity_nwu_m_s: Vec3
+
+
+@dataclass(frozen=True, kw_only=True)
+class AttitudeSample:
+    """ATTITUDE converted to FLU/NWU: roll as is, pitch and yaw (and rates) negated."""
+
+    recv_ns: int
+    time_boot_ms: int
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    roll_rate_rad_s: float
+    pitch_rate_rad_s: float
+    yaw_rate_rad_s: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class DistanceSample:
+    """DISTANCE_SENSOR in metres; orientation is MAV_SENSOR_ORIENTATION (12 = backwards)."""
+
+    recv_ns: int
+    time_boot_ms: int
+    sensor_id: int
+    sensor_type: int
+    orientation: int
+    distance_m: float
+    min_distance_m: float
+    max_distance_m: float
+    horizontal_fov_rad: float
+    vertical_fov_rad: float
+    signal_quality: int
+
+    @property
+    def range_m(self) -> float | None:
+        """inf beyond max_distance (nothing in range), None below min_distance (invalid)."""
+        if self.distance_m > self.max_distance_m:
+            return math.inf
+        if self.distance_m < self.min_distance_m or self.distance_m <= 0.0:
+            return None
+        return self.distance_m
+
+
+LinkSample = AutopilotInfo | LocalPositionSample | AttitudeSample | DistanceSample
+
+
+def _finite(name: str, *values: float) -> None:
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{name}: non-finite field in {values!r}")
+
+
+def autopilot_from_heartbeat(msg: Any, recv_ns: int) -> AutopilotInfo | None:
+    """HEARTBEAT -> AutopilotInfo, None unless it comes from a PX4 or ArduPilot autopilot."""
+    flavour = flavour_from_autopilot_id(int(msg.autopilot))
+    if flavour is None or int(msg.type) in (MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER):
+        return None
+    base_mode, custom_mode = int(msg.base_mode), int(msg.custom_mode)
+    return AutopilotInfo(
+        flavour=flavour,
+        system_id=int(msg.get_srcSystem()),
+        component_id=int(msg.get_srcComponent()),
+        vehicle_type=int(msg.type),
+        base_mode=base_mode,
+        custom_mode=custom_mode,
+        mode=decode_custom_mode(flavour, custom_mode),
+        armed=bool(base_mode & MAV_MODE_FLAG_SAFETY_ARMED),
+        system_status=int(msg.system_status),
+        recv_ns=recv_ns,
+    )
+
+
+def local_position_from_msg(msg: Any, recv_ns: int) -> LocalPositionSample:
+    """LOCAL_POSITION_NED -> world NWU sample; ValueError on non-finite fields."""
+    p = (float(msg.x), float(msg.y), float(msg.z))
+    v = (float(msg.vx), float(msg.vy), float(msg.vz))
+    _finite("LOCAL_POSITION_NED", *p, *v)
+    return LocalPositionSample(
+        recv_ns=recv_ns,
+        time_boot_ms=int(msg.time_boot_ms),
+        position_nwu_m=from_ned(p),
+        velocity_nwu_m_s=from_ned(v),
+    )
+
+
+def attitude_from_msg(msg: Any, recv_ns: int) -> AttitudeSample:
+    """ATTITUDE (FRD/NED) -> FLU/NWU sample; ValueError on non-finite fields."""
+    vals = [float(getattr(msg, k)) for k in
+            ("roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed")]
+    _finite("ATTITUDE", *vals)
+    roll, pitch, yaw, p, q, r = vals
+    return AttitudeSample(
+        recv_ns=recv_ns,
+        time_boot_ms=int(msg.time_boot_ms),
+        roll_rad=roll,
+        pitch_rad=-pitch,
+        yaw_rad=yaw_from_ned(yaw),
+        roll_rate_rad_s=p,
+        pitch_rate_rad_s=-q,
+        yaw_rate_rad_s=yaw_from_ned(r),
+    )
+
+
+def distance_from_msg(msg: Any, recv_ns: int) -> DistanceSample:
+    """DISTANCE_SENSOR (cm) -> sample in metres; ValueError on bad fields."""
+    hfov, vfov = float(msg.horizontal_fov), float(msg.vertical_fov)
+    _finite("DISTANCE_SENSOR fov", hfov, vfov)
+    lo, hi = int(msg.min_distance), int(msg.max_distance)
+    if hi < lo:
+        raise ValueError(f"DISTANCE_SENSOR: max_distance {hi} < min_distance {lo}")
+    return DistanceSample(
+        recv_ns=recv_ns,
+        time_boot_ms=int(msg.time_boot_ms),
+        sensor_id=int(msg.id),
+        sensor_type=int(msg.type),
+        orientation=int(msg.orientation),
+        distance_m=int(msg.current_distance) / 100.0,
+        min_distance_m=lo / 100.0,
+        max_distance_m=hi / 100.0,
+        horizontal_fov_rad=hfov,
+        vertical_fov_rad=vfov,
+        signal_quality=int(getattr(msg, "signal_quality", 0)),
+    )
+
+
+def velocity_setpoint_fields(
+    flavour: Flavour, v_body_flu_m_s: Vec3, yaw_rate_rad_s: float
+) -> tuple[int, int, Vec3, float]:
+    """Body FLU velocity + our yaw rate -> (frame, type_mask, FRD velocity, NED yaw rate)."""
+    _finite("velocity set point", *v_body_flu_m_s, yaw_rate_rad_s)
+    frame = MAV_FRAME_BODY_NED if flavour == "px4" else MAV_FRAME_BODY_OFFSET_NED
+    return frame, TYPE_MASK_VEL_YAW_RATE, to_ned(v_body_flu_m_s), yaw_to_ned(yaw_rate_rad_s)
+
+
+def mode_command_params(flavour: Flavour, name: str) -> tuple[float, float, float]:
+    """DO_SET_MODE param1..3 for a mode name (PX4: main and sub mode; ArduPilot: number)."""
+    if name not in mode_names(flavour):
+        raise ValueError(f"mode: unknown {flavour} mode {name!r}")
+    if flavour == "px4":
+        main, sub = PX4_MODES[name]
+        return float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub)
+    return float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(encode_custom_mode(flavour, name)), 0.0
+
+
+# ---------------------------------------------------------------- the link
+
+
+@dataclass
+class LinkStats:
+    """Counters of what the receive thread saw."""
+
+    received: dict[str, int] = field(default_factory=dict)
+    malformed: int = 0  # parser BAD_DATA (CRC, framing) and messages with bad field values
+    unknown: int = 0  # message ids this dialect does not know
+    ignored: int = 0  # valid messages this link does not use
+    heartbeats_sent: int = 0
+    setpoints_sent: int = 0
+
+
+def _check_url(url: str) -> None:
+    if url.startswith(("udpout:", "udpin:", "tcp:", "/dev/")) or url.upper().startswith("COM"):
+        return
+    raise ValueError(f"url: expected udpout:HOST:PORT, udpin:HOST:PORT, tcp:HOST:PORT or a serial "
+                     f"device such as /dev/ttyACM0, got {url!r}")
+
+
+class MavlinkLink:
+    """MAVLink connection from the companion computer to one flight controller."""
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        baud: int = 921600,
+        source_system: int = 1,
+        source_component: int = MAV_COMP_ID_ONBOARD_COMPUTER,
+        clock: Clock = time.monotonic_ns,
+        target_system: int | None = None,
+        heartbeat_period_s: float = 1.0,
+        link_lost_after_s: float = 5.0,
+    ) -> None:
+        _check_url(url)
+        if not 1 <= source_system <= 255:
+            raise ValueError(f"source_system: must be 1..255, got {source_system}")
+        if not 0 <= source_component <= 255:
+            raise ValueError(f"source_component: must be 0..255, got {source_component}")
+        if not (heartbeat_period_s > 0 and link_lost_after_s > 0):
+            raise ValueError("heartbeat_period_s and link_lost_after_s: must be > 0")
+        self.url = url
+        self.baud = baud
+        self.source_system = source_system
+        self.source_component = source_component
+        self.target_system = target_system
+        self.heartbeat_period_s = heartbeat_period_s
+        self.link_lost_after_ns = int(link_lost_after_s * 1e9)
+        self._clock = clock
+        self._start_ns = clock()
+        self._conn: Any = None
+        self._send_lock = threading.Lock()
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._listeners: list[Callable[[LinkSample], None]] = []
+        self._stats = LinkStats()
+        self._autopilot: AutopilotInfo | None = None
+        self._local_position: LocalPositionSample | None = None
+        self._attitude: AttitudeSample | None = None
+        self._distance: dict[int, DistanceSample] = {}
+        self._acks: dict[int, int] = {}
+
+    # -- lifecycle
+
+    def connect(self) -> None:
+        """Open the port, send a first HEARTBEAT and start the receive and heartbeat threads."""
+        if self._conn is not None:
+            return
+        mavutil = load_mavutil()
+        self._conn = mavutil.mavlink_connection(
+            self.url,
+            baud=self.baud,
+            source_system=self.source_system,
+            source_component=self.source_component,
+            autoreconnect=True,
+        )
+        self._stop.clear()
+        self._send_heartbeat()
+        self._threads = [
+            threading.Thread(target=self._rx_loop, name="mavlink-rx", daemon=True),
+            threading.Thread(target=self._hb_loop, name="mavlink-hb", daemon=True),
+        ]
+        for t in self._threads:
+            t.start()
+
+    def close(self) -> None:
+        """Stop the threads and close the port."""
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self._threads = []
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+
+    def __enter__(self) -> MavlinkLink:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def local_address(self) -> tuple[str, int] | None:
+        """Local (host, port) of a UDP link, None otherwise."""
+        port = getattr(self._conn, "port", None)
+        if port is None or not hasattr(port, "getsockname"):
+            return None
+        host, number = port.getsockname()[:2]
+        return str(host), int(number)
+
+    # -- state
+
+    def add_listener(self, fn: Callable[[LinkSample], None]) -> None:
+        """Call fn (on the receive thread) with every new sample; keep fn short."""
+        with self._cond:
+            self._listeners.append(fn)
+
+    @property
+    def autopilot(self) -> AutopilotInfo | None:
+        """Latest autopilot HEARTBEAT, None before the first."""
+        with self._cond:
+            return self._autopilot
+
+    @property
+    def flavour(self) -> Flavour | None:
+        """'px4' or 'ardupilot' from the HEARTBEAT's autopilot field."""
+        info = self.autopilot
+        return None if info is None else info.flavour
+
+    def local_position(self) -> LocalPositionSample | None:
+        """Latest LOCAL_POSITION_NED (world NWU)."""
+        with self._cond:
+            return self._local_position
+
+    def attitude(self) -> AttitudeSample | None:
+        """Latest ATTITUDE (FLU/NWU)."""
+        with self._cond:
+            return self._attitude
+
+    def distance(self, sensor_id: int | None = None) -> DistanceSample | None:
+        """Latest DISTANCE_SENSOR of sensor_id, or of any sensor if None."""
+        with self._cond:
+            if sensor_id is not None:
+                return self._distance.get(sensor_id)
+            if not self._distance:
+                return None
+            return max(self._distance.values(), key=lambda s: s.recv_ns)
+
+    def stats(self) -> LinkStats:
+        """A copy of the counters."""
+        with self._cond:
+            s = self._stats
+            return LinkStats(received=dict(s.received), malformed=s.malformed, unknown=s.unknown,
+                             ignored=s.ignored, heartbeats_sent=s.heartbeats_sent,
+                             setpoints_sent=s.setpoints_sent)
+
+    def link_lost(self) -> bool:
+        """True before the first autopilot HEARTBEAT or when none came for link_lost_after_s."""
+        info = self.autopilot
+        return info is None or self._clock() - info.recv_ns > self.link_lost_after_ns
+
+    def wait_autopilot(self, timeout_s: float) -> AutopilotInfo:
+        """Block until an autopilot HEARTBEAT has arrived; TimeoutError otherwise."""
+        with self._cond:
+            ok = self._cond.wait_for(lambda: self._autopilot is not None, timeout=timeout_s)
+            if not ok or self._autopilot is None:
+                raise TimeoutError(f"no autopilot heartbeat on {self.url} within {timeout_s} s")
+            return self._autopilot
+
+    def wait_mode(self, name: str, timeout_s: float) -> bool:
+        """Block until a HEARTBEAT reports mode `name`."""
+        with self._cond:
+            return self._cond.wait_for(
+                lambda: self._autopilot is not None and self._autopilot.mode == name,
+                timeout=timeout_s,
+            )
+
+    # -- commands
+
+    def _target(self) -> AutopilotInfo:
+        info = self.autopilot
+        if info is None:
+            raise RuntimeError("no autopilot heartbeat yet: call wait_autopilot() first")
+        return info
+
+    def _command_long(self, command: int, params: tuple[float, ...], timeout_s: float) -> bool:
+        info = self._target()
+        p = (*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)[:7]
+        with self._cond:
+            self._acks.pop(command, None)
+        with self._send_lock:
+            self._conn.mav.command_long_send(
+                info.system_id, info.component_id, command, 0, *p
+            )
+        with self._cond:
+            self._cond.wait_for(lambda: command in self._acks, timeout=timeout_s)
+            result = self._acks.pop(command, None)
+        return result == MAV_RESULT_ACCEPTED
+
+    def set_mode(self, name: str, timeout_s: float = 1.0) -> bool:
+        """Ask for a mode by name (GUIDED on ArduPilot, OFFBOARD on PX4); True if acknowledged.
+
+        PX4 refuses OFFBOARD unless set points already stream above 2 Hz: start the
+        stream (send_velocity) at least a second before calling this.
+        """
+        info = self._target()
+        return self._command_long(
+            MAV_CMD_DO_SET_MODE, mode_command_params(info.flavour, name), timeout_s
+        )
+
+    def arm(self, timeout_s: float = 1.0) -> bool:
+        """Arm the motors; True if acknowledged."""
+        return self._command_long(MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), timeout_s)
+
+    def disarm(self, timeout_s: float = 1.0) -> bool:
+        """Disarm the motors; True if acknowledged."""
+        return self._command_long(MAV_CMD_COMPONENT_ARM_DISARM, (0.0,), timeout_s)
+
+    def send_velocity(self, v_body_flu_m_s: Vec3, yaw_rate_rad_s: float) -> None:
+        """Send a body FLU velocity and yaw rate (CCW +) as SET_POSITION_TARGET_LOCAL_NED."""
+        info = self._target()
+        frame, mask, v, r = velocity_setpoint_fields(info.flavour, v_body_flu_m_s, yaw_rate_rad_s)
+        with self._send_lock:
+            self._conn.mav.set_position_target_local_ned_send(
+                self._time_boot_ms(), info.system_id, info.component_id, frame, mask,
+                0.0, 0.0, 0.0, v[0], v[1], v[2], 0.0, 0.0, 0.0, 0.0, r,
+            )
+        with self._cond:
+            self._stats.setpoints_sent += 1
+
+    # -- threads
+
+    def _time_boot_ms(self) -> int:
+        return ((self._clock() - self._start_ns) // 1_000_000) & 0xFFFFFFFF
+
+    def _send_heartbeat(self) -> None:
+        with self._send_lock:
+            self._conn.mav.heartbeat_send(
+                MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE
+            )
+        with self._cond:
+            self._stats.heartbeats_sent += 1
+
+    def _hb_loop(self) -> None:
+        while not self._stop.wait(self.heartbeat_period_s):
+            try:
+                self._send_heartbeat()
+            except OSError as e:
+                log.warning("heartbeat send failed on %s: %s", self.url, e)
+
+    def _rx_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self._conn.recv_match(blocking=True, timeout=0.1)
+            except (OSError, ValueError) as e:
+                log.warning("receive failed on %s: %s", self.url, e)
+                with self._cond:
+                    self._stats.malformed += 1
+                self._stop.wait(0.1)
+                continue
+            if msg is not None:
+                self._handle(msg)
+
+    def _handle(self, msg: Any) -> None:
+        recv_ns = self._clock()
+        kind = msg.get_type()
+        sample: LinkSample | None = None
+        try:
+            if kind == "BAD_DATA":
+                with self._cond:
+                    self._stats.malformed += 1
+                return
+            if kind.startswith("UNKNOWN_"):
+                with self._cond:
+                    self._stats.unknown += 1
+                return
+            src = int(msg.get_srcSystem())
+            if self.target_system is not None and src != self.target_system:
+                with self._cond:
+                    self._stats.ignored += 1
+                return
+            if kind == "HEARTBEAT":
+                sample = autopilot_from_heartbeat(msg, recv_ns)
+            elif kind == "LOCAL_POSITION_NED":
+                sample = local_position_from_msg(msg, recv_ns)
+            elif kind == "ATTITUDE":
+                sample = attitude_from_msg(msg, recv_ns)
+            elif kind == "DISTANCE_SENSOR":
+                sample = distance_from_msg(msg, recv_ns)
+            elif kind == "COMMAND_ACK":
+                with self._cond:
+                    self._acks[int(msg.command)] = int(msg.result)
+                    self._stats.received[kind] = self._stats.received.get(kind, 0) + 1
+                    self._cond.notify_all()
+                return
+        except (ValueError, AttributeError, TypeError) as e:
+            log.warning("dropped malformed %s: %s", kind, e)
+            with self._cond:
+                self._stats.malformed += 1
+            return
+        with self._cond:
+            if sample is None:
+                self._stats.ignored += 1
+                return
+            self._stats.received[kind] = self._stats.received.get(kind, 0) + 1
+            if isinstance(sample, AutopilotInfo):
+                self._autopilot = sample
+            elif isinstance(sample, LocalPositionSample):
+                self._local_position = sample
+            elif isinstance(sample, AttitudeSample):
+                self._attitude = sample
+            else:
+                self._distance[sample.sensor_id] = sample
+            listeners = list(self._listeners)
+            self._cond.notify_all()
+        for fn in listeners:
+            try:
+                fn(sample)
+            except Exception:
+                log.exception("link listener failed on %s", kind)
