@@ -1,0 +1,457 @@
+"""Flight-controller stand-in: speaks MAVLink like PX4 or ArduPilot over a UDP port.
+
+The physics (vehicle_model.step) runs at a fixed rate on its own thread against an injectable
+clock; the state machine (dkb_common.autopilot) decides what the vehicle is commanded to do.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from dkb_common.autopilot import (
+    AUTOPILOT_ID,
+    Autopilot,
+    AutopilotParams,
+    PositionTargetLocalNed,
+    SetpointVerdict,
+    decode_do_set_mode,
+)
+from dkb_common.vehicle_model import (
+    Vec3,
+    VehicleModelParams,
+    VehicleState,
+    step,
+    tilt_from_accel,
+    to_ned,
+    yaw_to_ned,
+)
+from services.drivers.mavlink_link import load_mavutil
+
+log = logging.getLogger(__name__)
+
+Clock = Callable[[], int]
+RangeProvider = Callable[[VehicleState], float | None]
+StepHook = Callable[[int, VehicleState], None]
+
+MAV_TYPE_QUADROTOR = 2
+MAV_STATE_STANDBY = 3
+MAV_STATE_ACTIVE = 4
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_RESULT_ACCEPTED = 0
+MAV_RESULT_TEMPORARILY_REJECTED = 1
+MAV_RESULT_DENIED = 2
+MAV_RESULT_UNSUPPORTED = 3
+MAV_RESULT_FAILED = 4
+MAV_SENSOR_ROTATION_YAW_180 = 12
+MAV_DISTANCE_SENSOR_ULTRASOUND = 1
+MSG_ID_SET_MODE = 11
+
+
+@dataclass(frozen=True, kw_only=True)
+class DistanceSensorConfig:
+    """One rangefinder reported as DISTANCE_SENSOR (defaults: the backward ultrasonic)."""
+
+    sensor_id: int = 0
+    orientation: int = MAV_SENSOR_ROTATION_YAW_180
+    sensor_type: int = MAV_DISTANCE_SENSOR_ULTRASOUND
+    min_distance_m: float = 0.2
+    max_distance_m: float = 4.0
+    horizontal_fov_rad: float = 0.52
+    vertical_fov_rad: float = 0.52
+    rate_hz: float = 20.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.min_distance_m < self.max_distance_m <= 655.0:
+            raise ValueError(
+                f"min_distance_m/max_distance_m: need 0 <= min < max <= 655, got "
+                f"{self.min_distance_m!r}, {self.max_distance_m!r}"
+            )
+        for name in ("horizontal_fov_rad", "vertical_fov_rad", "rate_hz"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name}: must be finite and > 0, got {value!r}")
+        if not 0 <= self.sensor_id <= 255:
+            raise ValueError(f"sensor_id: must be 0..255, got {self.sensor_id!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class EmulatorConfig:
+    """Autopilot emulator: behaviour, rates, vehicle model, initial pose and UDP port."""
+
+    autopilot: AutopilotParams = field(default_factory=AutopilotParams)
+    vehicle: VehicleModelParams = field(default_factory=VehicleModelParams)
+    distance_sensor: DistanceSensorConfig | None = field(default_factory=DistanceSensorConfig)
+    system_id: int = 1
+    component_id: int = 1
+    host: str = "127.0.0.1"
+    port: int = 0  # 0: chosen by the OS, see AutopilotEmulator.port
+    physics_rate_hz: float = 200.0
+    telemetry_rate_hz: float = 50.0  # LOCAL_POSITION_NED and ATTITUDE
+    heartbeat_rate_hz: float = 1.0
+    initial_position_m: Vec3 = (0.0, 0.0, 1.0)  # world NWU, hovering
+    initial_yaw_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("physics_rate_hz", "telemetry_rate_hz", "heartbeat_rate_hz"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name}: must be finite and > 0, got {value!r}")
+        if not 1 <= self.system_id <= 255:
+            raise ValueError(f"system_id: must be 1..255, got {self.system_id!r}")
+        if not 0 <= self.component_id <= 255:
+            raise ValueError(f"component_id: must be 0..255, got {self.component_id!r}")
+        if not 0 <= self.port <= 65535:
+            raise ValueError(f"port: must be 0..65535, got {self.port!r}")
+        # validates the pose (ValueError names the field)
+        VehicleState(position_m=self.initial_position_m, yaw_rad=self.initial_yaw_rad)
+
+    @property
+    def flavour(self) -> str:
+        """'px4' or 'ardupilot'."""
+        return self.autopilot.flavour
+
+
+@dataclass(frozen=True, kw_only=True)
+class EmulatorStats:
+    """Snapshot of the emulator's state and counters."""
+
+    mode: str
+    armed: bool
+    custom_mode: int
+    setpoints_accepted: int
+    setpoints_rejected: int
+    rejected_by_reason: dict[str, int]
+    bad_data: int
+    unknown: int
+    ignored: int
+    not_for_us: int
+    peer_heartbeats: int
+    commands: dict[int, int]  # command id -> count
+    physics_steps: int
+
+
+class AutopilotEmulator:
+    """PX4 or ArduPilot stand-in at its MAVLink interface, with ground truth on the side."""
+
+    def __init__(
+        self,
+        config: EmulatorConfig,
+        *,
+        clock: Clock = time.monotonic_ns,
+        range_provider: RangeProvider | None = None,
+        on_step: StepHook | None = None,
+    ) -> None:
+        self.config = config
+        self._clock = clock
+        self._range_provider = range_provider
+        self._on_step = on_step
+        self._lock = threading.Lock()
+        self._send_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._conn: Any = None
+        self._autopilot = Autopilot(config.autopilot)
+        self._state = VehicleState(
+            position_m=config.initial_position_m, yaw_rad=config.initial_yaw_rad
+        )
+        self._dt_ns = round(1e9 / config.physics_rate_hz)
+        self._boot_ns = clock()
+        self._sim_ns = self._boot_ns
+        self._steps = 0
+        self._bad_data = 0
+        self._unknown = 0
+        self._ignored = 0
+        self._not_for_us = 0
+        self._peer_heartbeats = 0
+        self._peers: set[tuple[int, int]] = set()
+        self._commands: dict[int, int] = {}
+
+    # -- lifecycle
+
+    def start(self) -> None:
+        """Bind the UDP port and start the receive and physics threads."""
+        if self._conn is not None:
+            return
+        mavutil = load_mavutil()
+        self._conn = mavutil.mavlink_connection(
+            f"udpin:{self.config.host}:{self.config.port}",
+            source_system=self.config.system_id,
+            source_component=self.config.component_id,
+        )
+        self._stop.clear()
+        with self._lock:
+            self._sim_ns = self._clock()
+        self._threads = [
+            threading.Thread(target=self._rx_loop, name="ap-emu-rx", daemon=True),
+            threading.Thread(target=self._sim_loop, name="ap-emu-sim", daemon=True),
+        ]
+        for t in self._threads:
+            t.start()
+
+    def close(self) -> None:
+        """Stop the threads and close the port."""
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self._threads = []
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+
+    def __enter__(self) -> AutopilotEmulator:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def port(self) -> int:
+        """The bound UDP port (after start())."""
+        if self._conn is None:
+            raise RuntimeError("emulator not started")
+        return int(self._conn.port.getsockname()[1])
+
+    @property
+    def companion_url(self) -> str:
+        """The URL a companion (MavlinkLink) connects with."""
+        return f"udpout:{self.config.host}:{self.port}"
+
+    # -- ground truth and status
+
+    def truth(self) -> VehicleState:
+        """The true vehicle state (world NWU)."""
+        with self._lock:
+            return self._state
+
+    def truth_stamped(self) -> tuple[int, VehicleState]:
+        """(simulation time ns on the emulator's clock, true state)."""
+        with self._lock:
+            return self._sim_ns, self._state
+
+    def stats(self) -> EmulatorStats:
+        """Current mode, arming and counters."""
+        with self._lock:
+            ap = self._autopilot
+            return EmulatorStats(
+                mode=ap.mode,
+                armed=ap.armed,
+                custom_mode=ap.custom_mode,
+                setpoints_accepted=ap.accepted_setpoints,
+                setpoints_rejected=ap.rejected_setpoints,
+                rejected_by_reason={k.value: v for k, v in ap.rejected_by_reason.items()},
+                bad_data=self._bad_data,
+                unknown=self._unknown,
+                ignored=self._ignored,
+                not_for_us=self._not_for_us,
+                peer_heartbeats=self._peer_heartbeats,
+                commands=dict(self._commands),
+                physics_steps=self._steps,
+            )
+
+    # -- physics and telemetry
+
+    def _advance(self, now_ns: int) -> list[tuple[int, VehicleState]]:
+        """Run fixed-dt physics steps up to now_ns (under the lock)."""
+        done: list[tuple[int, VehicleState]] = []
+        if now_ns - self._sim_ns > 1_000_000_000:
+            # the clock jumped (paused process): skip ahead rather than replay
+            self._sim_ns = now_ns - self._dt_ns
+        dt_s = self._dt_ns / 1e9
+        while self._sim_ns + self._dt_ns <= now_ns:
+            self._sim_ns += self._dt_ns
+            cmd = self._autopilot.tick(self._sim_ns)
+            self._state = step(
+                self._state, cmd.v_world_m_s, cmd.yaw_rate_rad_s, dt_s, self.config.vehicle
+            )
+            self._steps += 1
+            done.append((self._sim_ns, self._state))
+        return done
+
+    def _sim_loop(self) -> None:
+        cfg = self.config
+        tel_ns = round(1e9 / cfg.telemetry_rate_hz)
+        hb_ns = round(1e9 / cfg.heartbeat_rate_hz)
+        ds = cfg.distance_sensor
+        ds_ns = round(1e9 / ds.rate_hz) if ds is not None else 0
+        next_tel = next_hb = next_ds = self._clock()
+        while not self._stop.is_set():
+            now = self._clock()
+            with self._lock:
+                done = self._advance(now)
+                state = self._state
+                mode = (self._autopilot.base_mode, self._autopilot.custom_mode,
+                        self._autopilot.armed)
+            if self._on_step is not None:
+                for t_ns, s in done:
+                    self._on_step(t_ns, s)
+            try:
+                if now >= next_hb:
+                    next_hb = max(next_hb + hb_ns, now)
+                    self._send_heartbeat(*mode)
+                if now >= next_tel:
+                    next_tel = max(next_tel + tel_ns, now)
+                    self._send_telemetry(now, state)
+                if ds is not None and now >= next_ds:
+                    next_ds = max(next_ds + ds_ns, now)
+                    self._send_distance(now, state, ds)
+            except OSError as e:
+                log.warning("emulator send failed: %s", e)
+            self._stop.wait(self._dt_ns / 1e9)
+
+    def _boot_ms(self, now_ns: int) -> int:
+        return ((now_ns - self._boot_ns) // 1_000_000) & 0xFFFFFFFF
+
+    def _send_heartbeat(self, base_mode: int, custom_mode: int, armed: bool) -> None:
+        status = MAV_STATE_ACTIVE if armed else MAV_STATE_STANDBY
+        with self._send_lock:
+            self._conn.mav.heartbeat_send(
+                MAV_TYPE_QUADROTOR, AUTOPILOT_ID[self._autopilot.flavour], base_mode,
+                custom_mode, status,
+            )
+
+    def _send_telemetry(self, now_ns: int, s: VehicleState) -> None:
+        p, v = to_ned(s.position_m), to_ned(s.velocity_m_s)
+        roll, pitch, _ = tilt_from_accel(s.accel_m_s2, s.yaw_rad)
+        t_ms = self._boot_ms(now_ns)
+        with self._send_lock:
+            self._conn.mav.local_position_ned_send(t_ms, p[0], p[1], p[2], v[0], v[1], v[2])
+            # FLU -> FRD: roll kept, pitch and yaw (and their rates) negated
+            self._conn.mav.attitude_send(
+                t_ms, roll, -pitch, yaw_to_ned(s.yaw_rad), 0.0, 0.0, yaw_to_ned(s.yaw_rate_rad_s)
+            )
+
+    def _send_distance(self, now_ns: int, s: VehicleState, ds: DistanceSensorConfig) -> None:
+        if self._range_provider is None:
+            return
+        d_m = self._range_provider(s)
+        if d_m is None or math.isnan(d_m):
+            return  # no reading this cycle
+        max_cm = round(ds.max_distance_m * 100)
+        # beyond max_distance (or inf) is reported as max + 1 cm: nothing within range
+        cur_cm = max_cm + 1 if d_m > ds.max_distance_m else max(0, round(d_m * 100))
+        quality = 100 if cur_cm <= max_cm else 0
+        with self._send_lock:
+            self._conn.mav.distance_sensor_send(
+                self._boot_ms(now_ns), round(ds.min_distance_m * 100), max_cm, cur_cm,
+                ds.sensor_type, ds.sensor_id, ds.orientation, 255,
+                ds.horizontal_fov_rad, ds.vertical_fov_rad, (1.0, 0.0, 0.0, 0.0), quality,
+            )
+
+    # -- receive
+
+    def _rx_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self._conn.recv_match(blocking=True, timeout=0.1)
+            except (OSError, ValueError) as e:
+                log.warning("emulator receive failed: %s", e)
+                with self._lock:
+                    self._bad_data += 1
+                continue
+            if msg is not None:
+                self._handle(msg)
+
+    def _for_us(self, msg: Any) -> bool:
+        target = int(getattr(msg, "target_system", 0))
+        return target in (0, self.config.system_id)
+
+    def _handle(self, msg: Any) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            with self._lock:
+                self._bad_data += 1
+            return
+        if kind.startswith("UNKNOWN_"):
+            with self._lock:
+                self._unknown += 1
+            return
+        if kind == "HEARTBEAT":
+            peer = (int(msg.get_srcSystem()), int(msg.get_srcComponent()))
+            with self._lock:
+                self._peer_heartbeats += 1
+                first = peer not in self._peers
+                self._peers.add(peer)
+                mode = (self._autopilot.base_mode, self._autopilot.custom_mode,
+                        self._autopilot.armed)
+            if first:
+                # answer a new peer at once instead of at the next 1 Hz beat
+                self._send_heartbeat(*mode)
+            return
+        if kind not in ("SET_POSITION_TARGET_LOCAL_NED", "SET_MODE", "COMMAND_LONG"):
+            with self._lock:
+                self._ignored += 1
+            return
+        if not self._for_us(msg):
+            with self._lock:
+                self._not_for_us += 1
+            return
+        if kind == "SET_POSITION_TARGET_LOCAL_NED":
+            self._on_position_target(msg)
+        elif kind == "SET_MODE":
+            self._on_set_mode(msg)
+        else:
+            self._on_command_long(msg)
+
+    def _on_position_target(self, msg: Any) -> None:
+        sp = PositionTargetLocalNed(
+            coordinate_frame=int(msg.coordinate_frame),
+            type_mask=int(msg.type_mask),
+            vx=float(msg.vx),
+            vy=float(msg.vy),
+            vz=float(msg.vz),
+            yaw_rate=float(msg.yaw_rate),
+        )
+        now = self._clock()
+        with self._lock:
+            verdict = self._autopilot.on_position_target(sp, self._state.yaw_rad, now)
+        if verdict is not SetpointVerdict.ACCEPTED:
+            log.debug("set point rejected: %s (frame %d, mask %d)", verdict.value,
+                      sp.coordinate_frame, sp.type_mask)
+
+    def _on_set_mode(self, msg: Any) -> None:
+        now = self._clock()
+        with self._lock:
+            result = self._autopilot.request_mode_number(int(msg.custom_mode), now)
+        self._ack(MSG_ID_SET_MODE, MAV_RESULT_ACCEPTED if result.accepted else MAV_RESULT_DENIED,
+                  msg)
+
+    def _on_command_long(self, msg: Any) -> None:
+        command = int(msg.command)
+        now = self._clock()
+        with self._lock:
+            self._commands[command] = self._commands.get(command, 0) + 1
+            ap = self._autopilot
+            if command == MAV_CMD_DO_SET_MODE:
+                name = decode_do_set_mode(ap.flavour, float(msg.param2), float(msg.param3))
+                if name is None:
+                    result = MAV_RESULT_DENIED
+                else:
+                    ok = ap.request_mode(name, now).accepted
+                    result = MAV_RESULT_ACCEPTED if ok else MAV_RESULT_TEMPORARILY_REJECTED
+            elif command == MAV_CMD_COMPONENT_ARM_DISARM:
+                p1 = float(msg.param1)
+                if p1 in (0.0, 1.0):
+                    ap.set_armed(p1 == 1.0, now)
+                    result = MAV_RESULT_ACCEPTED
+                else:
+                    result = MAV_RESULT_DENIED
+            else:
+                result = MAV_RESULT_UNSUPPORTED
+        self._ack(command, result, msg)
+
+    def _ack(self, command: int, result: int, msg: Any) -> None:
+        try:
+            with self._send_lock:
+                self._conn.mav.command_ack_send(
+                    command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+                )
+        except OSError as e:
+            log.warning("emulator ack failed: %s", e)
