@@ -1,0 +1,273 @@
+"""Config loading: TOML tables onto nested frozen dataclasses, `--set a.b=VALUE` overrides.
+
+Supported field types: bool, int, float (an int is accepted), str, Literal[...], X | None,
+tuple[X, ...] (a TOML array), dict[str, X] (a TOML table), and nested dataclasses (tables).
+A config dataclass validates itself in `__post_init__`, raising ValueError whose text starts
+with the field name (`"lease_ms: must be > 0"`); the loader prefixes the table path and file.
+
+Services register themselves with `register_service(name, config_cls, run_fn)`; their config
+class subclasses `ServiceConfig` (tables `[identity]` and `[session]` plus their own keys).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import tomllib
+import types
+import typing
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal, TypeVar
+
+CHUNK_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")  # same rule as a key chunk in topology
+
+C = TypeVar("C")
+
+
+class ConfigError(ValueError):
+    """A config file, key or value that cannot be used; the text names file and key path."""
+
+
+# --------------------------------------------------------------------------- common tables
+
+
+def _check_chunk(name: str, value: str) -> None:
+    if not CHUNK_RE.fullmatch(value):
+        raise ValueError(f"{name}: {value!r} must match {CHUNK_RE.pattern}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ServiceIdentity:
+    """Who a service is: its keys live under dkb/<fleet>/<vehicle>/, its token is svc/<name>."""
+
+    fleet: str
+    vehicle: str
+    name: str
+
+    def __post_init__(self) -> None:
+        for f in ("fleet", "vehicle", "name"):
+            _check_chunk(f, getattr(self, f))
+
+    @property
+    def source(self) -> str:
+        """The `source` id this service writes into its messages."""
+        return f"{self.vehicle}/{self.name}"
+
+
+_ENDPOINT_RE = re.compile(r"[a-z0-9-]+/\S+")
+
+
+@dataclass(frozen=True, kw_only=True)
+class SessionConfig:
+    """How a service opens its Zenoh session."""
+
+    mode: Literal["peer", "client", "router"] = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    lease_ms: int = 10_000
+    zenoh_config_file: str | None = None  # a Zenoh JSON5 file to start from
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("peer", "client", "router"):
+            raise ValueError(f"mode: {self.mode!r} not one of peer, client, router")
+        for name in ("listen", "connect"):
+            for i, ep in enumerate(getattr(self, name)):
+                if not _ENDPOINT_RE.fullmatch(ep):
+                    raise ValueError(f"{name}[{i}]: {ep!r} is not an endpoint like tcp/HOST:PORT")
+        if self.mode == "client" and not self.connect and self.zenoh_config_file is None:
+            raise ValueError("connect: client mode needs at least one router endpoint")
+        if not 100 <= self.lease_ms <= 600_000:
+            raise ValueError(f"lease_ms: {self.lease_ms} not in [100, 600000]")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ServiceConfig:
+    """Base of every service's config: identity and session, then the service's own keys."""
+
+    identity: ServiceIdentity
+    session: SessionConfig = field(default_factory=SessionConfig)
+
+
+# --------------------------------------------------------------------------- registry
+
+RunFn = Callable[[Any], int]
+
+
+@dataclass(frozen=True, kw_only=True)
+class ServiceEntry:
+    name: str
+    config_cls: type[ServiceConfig]
+    run_fn: RunFn
+
+
+_REGISTRY: dict[str, ServiceEntry] = {}
+
+
+def register_service(name: str, config_cls: type[ServiceConfig], run_fn: RunFn) -> ServiceEntry:
+    """Make `dkb run <name>` load `config_cls` and call `run_fn(config) -> exit code`."""
+    _check_chunk("name", name)
+    if not (isinstance(config_cls, type) and issubclass(config_cls, ServiceConfig)):
+        raise TypeError(f"config_cls of {name!r}: must subclass ServiceConfig")
+    entry = ServiceEntry(name=name, config_cls=config_cls, run_fn=run_fn)
+    old = _REGISTRY.get(name)
+    if old is not None and old != entry:
+        raise ValueError(f"service {name!r} already registered differently")
+    _REGISTRY[name] = entry
+    return entry
+
+
+def registered_services() -> Mapping[str, ServiceEntry]:
+    return types.MappingProxyType(_REGISTRY)
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """`a.b=VALUE` -> (["a", "b"], value); VALUE is a TOML value if it parses, else a string."""
+    k, sep, raw = text.partition("=")
+    path = k.strip().split(".")
+    if not sep or not all(CHUNK_RE.fullmatch(p) for p in path):
+        raise ConfigError(f"--set {text!r}: expected KEY=VALUE with KEY like a.b.c")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return path, value
+
+
+def _set_path(data: dict[str, Any], path: list[str], value: Any, where: str) -> None:
+    node = data
+    for i, p in enumerate(path[:-1]):
+        nxt = node.setdefault(p, {})
+        if not isinstance(nxt, dict):
+            raise ConfigError(f"{where}: {'.'.join(path[: i + 1])} is not a table")
+        node = nxt
+    node[path[-1]] = value
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def _convert(tp: Any, value: Any, path: str) -> Any:
+    """`value` (from TOML) as type `tp`; ValueError naming `path` if it does not fit."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if dataclasses.is_dataclass(tp) and isinstance(tp, type):
+        if not isinstance(value, dict):
+            raise ValueError(f"{path}: expected a table, got {type(value).__name__}")
+        return _build(tp, value, path)
+    if origin in (types.UnionType, typing.Union):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _convert(a, value, path)
+            except ValueError as e:
+                errors.append(str(e))
+        raise ValueError(errors[0] if len(errors) == 1 else f"{path}: expected {_type_name(tp)}")
+    if origin is Literal:
+        if value not in args:
+            raise ValueError(f"{path}: {value!r} not one of {', '.join(map(str, args))}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, list):
+            raise ValueError(f"{path}: expected an array, got {type(value).__name__}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, f"{path}[{i}]") for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise ValueError(f"{path}: expected {len(args)} elements, got {len(value)}")
+        return tuple(
+            _convert(a, v, f"{path}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True))
+        )
+    if origin in (dict, Mapping):
+        if not isinstance(value, dict):
+            raise ValueError(f"{path}: expected a table, got {type(value).__name__}")
+        return {k: _convert(args[1], v, f"{path}.{k}") for k, v in value.items()}
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{path}: expected bool, got {type(value).__name__}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{path}: expected int, got {type(value).__name__}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"{path}: expected float, got {type(value).__name__}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ValueError(f"{path}: expected str, got {type(value).__name__}")
+        return value
+    if tp is Any:
+        return value
+    raise TypeError(f"{path}: unsupported config field type {_type_name(tp)}")
+
+
+def _build(cls: type[C], data: Mapping[str, Any], prefix: str) -> C:
+    hints = typing.get_type_hints(cls)
+    flds = {f.name: f for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
+    dot = f"{prefix}." if prefix else ""
+    for k in data:
+        if k not in flds:
+            raise ValueError(f"{dot}{k}: unknown key (known: {', '.join(sorted(flds))})")
+    kwargs: dict[str, Any] = {}
+    for name, f in flds.items():
+        if name in data:
+            kwargs[name] = _convert(hints[name], data[name], f"{dot}{name}")
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ValueError(f"{dot}{name}: missing key")
+    try:
+        return cls(**kwargs)
+    except ValueError as e:  # __post_init__ names the field; add the table path
+        raise ValueError(f"{dot}{e}") from None
+
+
+def config_from_dict(cls: type[C], data: Mapping[str, Any], where: str = "<config>") -> C:
+    """Build `cls` from already parsed TOML data; ConfigError prefixed with `where`."""
+    try:
+        return _build(cls, data, "")
+    except ValueError as e:
+        raise ConfigError(f"{where}: {e}") from None
+
+
+def load_config(
+    cls: type[C],
+    path: str | None,
+    overrides: Sequence[str] = (),
+    *,
+    defaults: Sequence[str] = (),
+) -> C:
+    """Load TOML `path` (or nothing) into `cls`; `defaults` fill absent keys, `overrides` win."""
+    data: dict[str, Any] = {}
+    where = str(path) if path is not None else "<no file>"
+    if path is not None:
+        try:
+            with open(path, "rb") as fh:
+                data = tomllib.load(fh)
+        except OSError as e:
+            raise ConfigError(f"{where}: cannot read ({e.strerror or e})") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{where}: invalid TOML ({e})") from None
+    for text in defaults:
+        keys, value = parse_override(text)
+        node: Any = data
+        for k in keys[:-1]:
+            node = node.get(k, {}) if isinstance(node, dict) else {}
+        if not (isinstance(node, dict) and keys[-1] in node):
+            _set_path(data, keys, value, where)
+    for text in overrides:
+        keys, value = parse_override(text)
+        _set_path(data, keys, value, f"--set {text}")
+    try:
+        return _build(cls, data, "")
+    except ValueError as e:
+        src = where if not overrides else f"{where} (with --set {' '.join(overrides)})"
+        raise ConfigError(f"{src}: {e}") from None
