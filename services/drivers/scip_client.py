@@ -101,7 +101,7 @@ class SerialTransport:
         self._ser.close()
 
 
-@dataclass(frozen=True, kw_only=True)
+@dataclass(frozen=True, kw_only=True, eq=False)  # holds an array: compare fields explicitly
 class ScipScan:
     """One scan: host-clock measurement time (step 0), geometry, ranges in metres."""
 
