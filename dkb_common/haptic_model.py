@@ -1,0 +1,165 @@
+"""Admittance haptic joystick model (paper II-A, Fig. 1, eq. 2), for the haptic simulator.
+
+A 3-DoF end effector of mass m is position servoed to a reference xi_ref by a PD servo of
+natural frequency w_n and damping ratio zeta (K = m w_n^2, B = 2 zeta w_n m), with actuator
+saturation and hard workspace stops. The pilot holds the handle through a spring-damper hand
+(stiffness k_h, damping b_h) whose anchor x_h the pilot moves to regulate the felt force to
+the desired force f_d with time constant tau_h:
+
+    f_s   = k_h (x_h - xi)                          hand spring
+    dx_h  = (f_d - f_s) / (k_h tau_h)               the pilot's force control
+    f_m   = f_s + b_h (dx_h - dxi)                  what the force sensor measures
+    m ddxi = sat(K (xi_ref - xi) - B dxi) + f_m     end effector
+
+In steady state f_m = f_d. When the servo drives the handle back into the hand (the boundary
+closing in, eq. 6) the spring compresses faster than the pilot adapts, so f_m rises above f_d:
+the pilot feels the boundary. The admittance loop closes outside: v_ref = k1 f_m (eq. 2 and 7),
+xi_ref = k2 v (eq. 6). Axes are the joystick's, aligned with the body frame FLU.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True, kw_only=True)
+class JoystickParams:
+    """Physical parameters of the joystick and of the pilot's hand."""
+
+    mass_kg: float = 0.5
+    servo_natural_freq_hz: float = 8.0
+    servo_damping_ratio: float = 0.7
+    max_servo_force_n: float = 40.0
+    workspace_m: tuple[float, float, float] = (0.06, 0.06, 0.06)
+    hand_stiffness_n_m: float = 300.0
+    hand_damping_n_s_m: float = 5.0
+    hand_force_tau_s: float = 0.15
+    max_substep_s: float = 0.0005
+
+    def __post_init__(self) -> None:
+        for name in ("mass_kg", "servo_natural_freq_hz", "max_servo_force_n",
+                     "hand_stiffness_n_m", "hand_force_tau_s", "max_substep_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {v!r}")
+        for name in ("servo_damping_ratio", "hand_damping_n_s_m"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
+        ws = np.asarray(self.workspace_m, dtype=np.float64)
+        if ws.shape != (3,) or not np.all(np.isfinite(ws) & (ws > 0)):
+            raise ValueError(f"workspace_m must be 3 finite numbers > 0, got {self.workspace_m!r}")
+        object.__setattr__(self, "workspace_m", (float(ws[0]), float(ws[1]), float(ws[2])))
+
+    @property
+    def servo_stiffness_n_m(self) -> float:
+        """K = m w_n^2."""
+        return self.mass_kg * (2 * math.pi * self.servo_natural_freq_hz) ** 2
+
+    @property
+    def servo_damping_n_s_m(self) -> float:
+        """B = 2 zeta w_n m."""
+        return 2 * self.servo_damping_ratio * 2 * math.pi * self.servo_natural_freq_hz * (
+            self.mass_kg)
+
+
+def _vec3(value: ArrayLike, what: str) -> FloatArray:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.shape != (3,) or not np.isfinite(arr).all():
+        raise ValueError(f"{what} must be 3 finite numbers, got {value!r}")
+    return arr
+
+
+def _zeros() -> FloatArray:
+    return np.zeros(3)
+
+
+@dataclass(frozen=True, kw_only=True)
+class JoystickState:
+    """Joystick state: end effector, hand anchor and the latest sensor and servo forces."""
+
+    t_s: float = 0.0
+    pos_m: FloatArray = field(default_factory=_zeros)
+    vel_m_s: FloatArray = field(default_factory=_zeros)
+    hand_pos_m: FloatArray = field(default_factory=_zeros)
+    force_meas_n: FloatArray = field(default_factory=_zeros)
+    servo_force_n: FloatArray = field(default_factory=_zeros)
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.t_s):
+            raise ValueError(f"t_s must be finite, got {self.t_s!r}")
+        for name in ("pos_m", "vel_m_s", "hand_pos_m", "force_meas_n", "servo_force_n"):
+            object.__setattr__(self, name, _vec3(getattr(self, name), name))
+
+
+def initial_state(params: JoystickParams, pos_m: ArrayLike = (0.0, 0.0, 0.0),
+                  t_s: float = 0.0) -> JoystickState:
+    """The joystick at rest at pos_m, the pilot's hand relaxed on the handle."""
+    p = np.clip(_vec3(pos_m, "pos_m"), -np.array(params.workspace_m), params.workspace_m)
+    return JoystickState(t_s=t_s, pos_m=p, hand_pos_m=p.copy())
+
+
+def step(
+    state: JoystickState,
+    xi_ref_m: ArrayLike,
+    pilot_force_n: ArrayLike,
+    dt_s: float,
+    params: JoystickParams,
+) -> JoystickState:
+    """Advance the joystick by dt_s (typically 1 ms) toward xi_ref_m under the pilot's force.
+
+    pilot_force_n is the force the pilot wants to apply (a pilot model's output). The state's
+    force_meas_n is what the force sensor reads at the end of the step.
+    """
+    if not (math.isfinite(dt_s) and dt_s > 0):
+        raise ValueError(f"dt_s must be finite and > 0, got {dt_s!r}")
+    ws = params.workspace_m
+    ref = _vec3(xi_ref_m, "xi_ref_m").tolist()
+    f_d = _vec3(pilot_force_n, "pilot_force_n").tolist()
+    k_s, b_s = params.servo_stiffness_n_m, params.servo_damping_n_s_m
+    k_h, b_h, tau_h = params.hand_stiffness_n_m, params.hand_damping_n_s_m, params.hand_force_tau_s
+    fmax, m = params.max_servo_force_n, params.mass_kg
+    n_sub = max(1, math.ceil(dt_s / params.max_substep_s - 1e-9))
+    h = dt_s / n_sub
+    pos, vel, hand = state.pos_m.tolist(), state.vel_m_s.tolist(), state.hand_pos_m.tolist()
+    f_meas, f_servo = state.force_meas_n.tolist(), state.servo_force_n.tolist()
+    # Plain floats per axis: at 1 kHz, numpy's per-call cost on 3-vectors would dominate.
+    for k in range(3):
+        lim = ws[k]
+        r = min(max(ref[k], -lim), lim)
+        x, v, xh = pos[k], vel[k], hand[k]
+        f_m, f_sv = f_meas[k], f_servo[k]
+        for _ in range(n_sub):
+            f_spring = k_h * (xh - x)
+            vh = (f_d[k] - f_spring) / (k_h * tau_h)
+            f_m = f_spring + b_h * (vh - v)
+            f_sv = min(max(k_s * (r - x) - b_s * v, -fmax), fmax)
+            # Semi-implicit Euler: velocity first, then positions with the new velocity.
+            v += h * (f_sv + f_m) / m
+            x += h * v
+            xh += h * vh
+            # Hard workspace stops: no penetration, no velocity into the stop.
+            if x > lim:
+                x, v = lim, min(v, 0.0)
+            elif x < -lim:
+                x, v = -lim, max(v, 0.0)
+        pos[k], vel[k], hand[k], f_meas[k], f_servo[k] = x, v, xh, f_m, f_sv
+    return JoystickState(t_s=state.t_s + dt_s, pos_m=np.array(pos), vel_m_s=np.array(vel),
+                         hand_pos_m=np.array(hand), force_meas_n=np.array(f_meas),
+                         servo_force_n=np.array(f_servo))
+
+
+def in_contact(xi_ref_m: ArrayLike, xi_free_m: ArrayLike, *, tol_m: float = 1e-6) -> bool:
+    """True when the servo reference sits on the boundary (eq. 6 moved it off k2 v).
+
+    xi_free_m is the unconstrained reference k2 v, xi_ref_m the one sent to the servo (the
+    god-object); they differ only when the boundary is active.
+    """
+    d = _vec3(xi_ref_m, "xi_ref_m") - _vec3(xi_free_m, "xi_free_m")
+    return bool(np.linalg.norm(d) > tol_m)

@@ -1,0 +1,363 @@
+"""Pilot models: the force a pilot applies to the joystick, as a function of time and view.
+
+Every pilot returns a desired force (N) in the vehicle's body frame FLU (x forward, y left,
+z up), the joystick's axes. The pilot sees the true vehicle pose and velocity (world frame NWU,
+yaw psi ccw about +z) and the joystick. Pilots that aim for a speed take the admittance gain
+k1 of eq. 2 (v_ref = k1 f_user) and push with f = v_wanted / k1.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from dkb_common.world import World
+
+FloatArray = NDArray[np.float64]
+
+
+def _vec3(value: ArrayLike, what: str) -> FloatArray:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{what} must be 3 finite numbers, got {value!r}")
+    return arr
+
+
+def world_to_body(vec_world: ArrayLike, yaw_rad: float) -> FloatArray:
+    """Rotate a world-frame (NWU) vector into the body frame (FLU) of a vehicle at yaw_rad."""
+    v = np.asarray(vec_world, dtype=np.float64)
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([c * v[0] + s * v[1], -s * v[0] + c * v[1], v[2]])
+
+
+@dataclass(frozen=True, kw_only=True)
+class PilotObservation:
+    """What the pilot sees: the true vehicle state (world NWU) and the joystick (body FLU)."""
+
+    position_world_m: FloatArray
+    vel_world_m_s: FloatArray
+    yaw_rad: float
+    joystick_pos_m: FloatArray = field(default_factory=lambda: np.zeros(3))
+    joystick_in_contact: bool = False
+
+    def __post_init__(self) -> None:
+        object.__setattr__(
+            self, "position_world_m", _vec3(self.position_world_m, "position_world_m")
+        )
+        object.__setattr__(self, "vel_world_m_s", _vec3(self.vel_world_m_s, "vel_world_m_s"))
+        object.__setattr__(self, "joystick_pos_m", _vec3(self.joystick_pos_m, "joystick_pos_m"))
+        if not math.isfinite(self.yaw_rad):
+            raise ValueError(f"yaw_rad must be finite, got {self.yaw_rad!r}")
+
+
+class Pilot(Protocol):
+    """A pilot model: desired joystick force (N, body FLU) at time t_s."""
+
+    def force(self, t_s: float, obs: PilotObservation) -> FloatArray: ...
+
+
+def _check_k1(k1: float) -> None:
+    if not (math.isfinite(k1) and k1 > 0):
+        raise ValueError(f"k1_m_s_per_n must be finite and > 0, got {k1!r}")
+
+
+def _check_window(start_s: float, stop_s: float) -> None:
+    if not math.isfinite(start_s) or math.isnan(stop_s) or stop_s < start_s:
+        raise ValueError(f"need finite start_s <= stop_s, got {start_s!r}, {stop_s!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ConstantPush:
+    """A constant body-frame force between start_s and stop_s (the paper's simulation, II-E)."""
+
+    force_n: tuple[float, float, float]
+    start_s: float = 0.0
+    stop_s: float = math.inf
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "force_n", tuple(float(v) for v in _vec3(self.force_n, "force_n")))
+        _check_window(self.start_s, self.stop_s)
+
+    @classmethod
+    def for_speed(
+        cls, vel_body_m_s: Sequence[float], k1_m_s_per_n: float, **kw: float
+    ) -> ConstantPush:
+        """The push whose set point k1 f equals vel_body_m_s (eq. 2)."""
+        _check_k1(k1_m_s_per_n)
+        v = _vec3(vel_body_m_s, "vel_body_m_s") / k1_m_s_per_n
+        return cls(force_n=(float(v[0]), float(v[1]), float(v[2])), **kw)
+
+    def force(self, t_s: float, obs: PilotObservation) -> FloatArray:
+        if self.start_s <= t_s < self.stop_s:
+            return np.array(self.force_n)
+        return np.zeros(3)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ObliquePush:
+    """A constant horizontal push at angle_deg from body forward (ccw, + to the left)."""
+
+    angle_deg: float
+    force_magnitude_n: float = 4.0
+    start_s: float = 0.0
+    stop_s: float = math.inf
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.angle_deg):
+            raise ValueError(f"angle_deg must be finite, got {self.angle_deg!r}")
+        if not (math.isfinite(self.force_magnitude_n) and self.force_magnitude_n >= 0):
+            raise ValueError(f"force_magnitude_n must be finite and >= 0, got "
+                             f"{self.force_magnitude_n!r}")
+        _check_window(self.start_s, self.stop_s)
+
+    @classmethod
+    def for_speed(
+        cls, angle_deg: float, speed_m_s: float, k1_m_s_per_n: float, **kw: float
+    ) -> ObliquePush:
+        """The oblique push whose set point k1 f has magnitude speed_m_s (eq. 2)."""
+        _check_k1(k1_m_s_per_n)
+        return cls(angle_deg=angle_deg, force_magnitude_n=speed_m_s / k1_m_s_per_n, **kw)
+
+    def force(self, t_s: float, obs: PilotObservation) -> FloatArray:
+        if not self.start_s <= t_s < self.stop_s:
+            return np.zeros(3)
+        a = math.radians(self.angle_deg)
+        return self.force_magnitude_n * np.array([math.cos(a), math.sin(a), 0.0])
+
+
+def _envelope(t_s: float, start_s: float, end_s: float, ramp_s: float) -> float:
+    """Smooth 0..1..0 window over [start_s, end_s] with raised-cosine ramps of ramp_s."""
+    if t_s <= start_s or t_s >= end_s:
+        return 0.0
+    if ramp_s <= 0:
+        return 1.0
+    x = min(t_s - start_s, end_s - t_s, ramp_s) / ramp_s
+    return 0.5 - 0.5 * math.cos(math.pi * x)
+
+
+@dataclass(frozen=True, kw_only=True)
+class WallAttemptsConfig:
+    """Scenario A: hover, then per attempt push at the wall, release, back off home, settle.
+
+    Attempt i pushes along wall_dir_world rotated by angles_deg[i] about +z (0 = head on).
+    """
+
+    k1_m_s_per_n: float = 0.1
+    push_speed_m_s: float = 0.4
+    back_speed_m_s: float = 0.3
+    home_gain_1_s: float = 1.0
+    hover_s: float = 3.0
+    push_s: float = 5.0
+    release_s: float = 1.0
+    back_s: float = 3.0
+    settle_s: float = 1.0
+    ramp_s: float = 0.3
+    angles_deg: tuple[float, ...] = (0.0, 0.0, 20.0, -25.0, 0.0, 35.0)
+    wall_dir_world: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    home_m: tuple[float, float, float] | None = None
+
+    def __post_init__(self) -> None:
+        _check_k1(self.k1_m_s_per_n)
+        for name in ("push_speed_m_s", "back_speed_m_s", "home_gain_1_s", "hover_s", "push_s",
+                     "release_s", "back_s", "settle_s", "ramp_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
+        if not self.angles_deg or not all(math.isfinite(a) for a in self.angles_deg):
+            raise ValueError("angles_deg must be a non-empty tuple of finite angles")
+        object.__setattr__(self, "angles_deg", tuple(float(a) for a in self.angles_deg))
+        d = _vec3(self.wall_dir_world, "wall_dir_world")
+        if np.linalg.norm(d) == 0:
+            raise ValueError("wall_dir_world must be non-zero")
+        if self.home_m is not None:
+            _vec3(self.home_m, "home_m")
+
+    @property
+    def period_s(self) -> float:
+        return self.push_s + self.release_s + self.back_s + self.settle_s
+
+    @property
+    def duration_s(self) -> float:
+        return self.hover_s + len(self.angles_deg) * self.period_s
+
+
+class WallAttempts:
+    """Scenario A pilot (paper III-B 1): repeated attempts to fly into a wall, some oblique."""
+
+    def __init__(self, cfg: WallAttemptsConfig) -> None:
+        self.cfg = cfg
+        self._home: FloatArray | None = None if cfg.home_m is None else np.array(cfg.home_m)
+
+    def phase(self, t_s: float) -> tuple[str, int]:
+        """('hover'|'push'|'release'|'back'|'settle'|'done', attempt index) at t_s."""
+        c = self.cfg
+        if t_s < c.hover_s:
+            return "hover", -1
+        i, r = divmod(t_s - c.hover_s, c.period_s)
+        if i >= len(c.angles_deg):
+            return "done", len(c.angles_deg) - 1
+        for name, length in (("push", c.push_s), ("release", c.release_s), ("back", c.back_s)):
+            if r < length:
+                return name, int(i)
+            r -= length
+        return "settle", int(i)
+
+    def force(self, t_s: float, obs: PilotObservation) -> FloatArray:
+        c = self.cfg
+        if self._home is None:
+            self._home = obs.position_world_m.copy()
+        name, i = self.phase(t_s)
+        t0 = c.hover_s + max(i, 0) * c.period_s
+        if name == "push":
+            a = math.radians(c.angles_deg[i])
+            d = np.array(c.wall_dir_world) / np.linalg.norm(c.wall_dir_world)
+            d = np.array([math.cos(a) * d[0] - math.sin(a) * d[1],
+                          math.sin(a) * d[0] + math.cos(a) * d[1], d[2]])
+            v_world = c.push_speed_m_s * d * _envelope(t_s, t0, t0 + c.push_s, c.ramp_s)
+        elif name == "back":
+            tb = t0 + c.push_s + c.release_s
+            err = self._home - obs.position_world_m
+            v_world = c.home_gain_1_s * err
+            speed = float(np.linalg.norm(v_world))
+            if speed > c.back_speed_m_s:
+                v_world *= c.back_speed_m_s / speed
+            v_world = v_world * _envelope(t_s, tb, tb + c.back_s, c.ramp_s)
+        else:
+            return np.zeros(3)
+        return world_to_body(v_world, obs.yaw_rad) / c.k1_m_s_per_n
+
+
+@dataclass(frozen=True, kw_only=True)
+class WaypointCourseConfig:
+    """Scenario B pilot: pursue each waypoint at cruise speed, slowing for the last one.
+
+    The commanded force passes a first-order low-pass (reaction_tau_s), the pilot's lag.
+    """
+
+    k1_m_s_per_n: float = 0.1
+    cruise_speed_m_s: float = 0.3
+    approach_gain_1_s: float = 1.0
+    reaction_tau_s: float = 0.3
+    max_force_n: float = 10.0
+    default_tolerance_m: float = 0.25
+
+    def __post_init__(self) -> None:
+        _check_k1(self.k1_m_s_per_n)
+        for name in ("cruise_speed_m_s", "approach_gain_1_s", "max_force_n",
+                     "default_tolerance_m"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {v!r}")
+        if not (math.isfinite(self.reaction_tau_s) and self.reaction_tau_s >= 0):
+            raise ValueError(f"reaction_tau_s must be finite and >= 0, got "
+                             f"{self.reaction_tau_s!r}")
+
+
+class WaypointCourse:
+    """Scenario B pilot (paper III-B 2): flies a course of waypoints, reports `completed`."""
+
+    def __init__(
+        self,
+        cfg: WaypointCourseConfig,
+        waypoints_m: Sequence[Sequence[float]],
+        tolerances_m: Sequence[float] | None = None,
+    ) -> None:
+        if len(waypoints_m) == 0:
+            raise ValueError("waypoints_m must not be empty")
+        self.cfg = cfg
+        self.waypoints_m = np.array([_vec3(w, f"waypoints_m[{i}]")
+                                     for i, w in enumerate(waypoints_m)])
+        tol = [cfg.default_tolerance_m] * len(waypoints_m) if tolerances_m is None else list(
+            tolerances_m)
+        if len(tol) != len(waypoints_m) or not all(math.isfinite(t) and t > 0 for t in tol):
+            raise ValueError("tolerances_m must hold one finite, positive value per waypoint")
+        self.tolerances_m = np.array(tol, dtype=np.float64)
+        self.index = 0
+        self.reached_t_s: list[float] = []
+        self._filtered = np.zeros(3)
+        self._last_t_s: float | None = None
+
+    @classmethod
+    def from_world(cls, cfg: WaypointCourseConfig, world: World) -> WaypointCourse:
+        """The course of a world file's [[waypoint]] entries."""
+        return cls(cfg, [w.position_m for w in world.waypoints],
+                   [w.tolerance_m for w in world.waypoints])
+
+    @property
+    def completed(self) -> bool:
+        return self.index >= len(self.waypoints_m)
+
+    @property
+    def completion_time_s(self) -> float | None:
+        return self.reached_t_s[-1] if self.completed else None
+
+    def _wanted_vel_world(self, t_s: float, p: FloatArray) -> FloatArray:
+        c = self.cfg
+        while not self.completed:
+            err = self.waypoints_m[self.index] - p
+            dist = float(np.linalg.norm(err))
+            if dist > self.tolerances_m[self.index]:
+                last = self.index == len(self.waypoints_m) - 1
+                speed = min(c.cruise_speed_m_s, c.approach_gain_1_s * dist) if last else (
+                    c.cruise_speed_m_s)
+                return np.asarray(err * (speed / dist), dtype=np.float64)
+            self.reached_t_s.append(t_s)
+            self.index += 1
+        return np.zeros(3)
+
+    def force(self, t_s: float, obs: PilotObservation) -> FloatArray:
+        c = self.cfg
+        if self._last_t_s is not None and t_s < self._last_t_s:
+            raise ValueError(f"time went backwards: {t_s} < {self._last_t_s}")
+        dt = 0.0 if self._last_t_s is None else t_s - self._last_t_s
+        self._last_t_s = t_s
+        v_world = self._wanted_vel_world(t_s, obs.position_world_m)
+        target = world_to_body(v_world, obs.yaw_rad) / c.k1_m_s_per_n
+        mag = float(np.linalg.norm(target))
+        if mag > c.max_force_n:
+            target *= c.max_force_n / mag
+        alpha = 1.0 if c.reaction_tau_s == 0 else 1.0 - math.exp(-dt / c.reaction_tau_s)
+        self._filtered = self._filtered + alpha * (target - self._filtered)
+        return self._filtered.copy()
+
+
+def _make_constant(params: Mapping[str, Any], world: World | None) -> Pilot:
+    return ConstantPush(**params)
+
+
+def _make_oblique(params: Mapping[str, Any], world: World | None) -> Pilot:
+    return ObliquePush(**params)
+
+
+def _make_wall(params: Mapping[str, Any], world: World | None) -> Pilot:
+    return WallAttempts(WallAttemptsConfig(**params))
+
+
+def _make_course(params: Mapping[str, Any], world: World | None) -> Pilot:
+    if world is None or not world.waypoints:
+        raise ValueError("waypoint_course needs a world with [[waypoint]] entries")
+    return WaypointCourse.from_world(WaypointCourseConfig(**params), world)
+
+
+PILOTS: dict[str, Callable[[Mapping[str, Any], World | None], Pilot]] = {
+    "constant_push": _make_constant,
+    "oblique_push": _make_oblique,
+    "wall_attempts": _make_wall,
+    "waypoint_course": _make_course,
+}
+
+
+def make_pilot(kind: str, params: Mapping[str, Any] | None = None,
+               world: World | None = None) -> Pilot:
+    """Build a pilot by name (a key of PILOTS) from its config fields."""
+    if kind not in PILOTS:
+        raise ValueError(f"unknown pilot {kind!r}; known: {sorted(PILOTS)}")
+    try:
+        return PILOTS[kind](dict(params or {}), world)
+    except TypeError as exc:
+        raise ValueError(f"pilot {kind!r}: bad parameters: {exc}") from exc
