@@ -50,7 +50,10 @@ def bearing_angles(v: npt.ArrayLike) -> tuple[float, float]:
 
 
 def _vec3(v: npt.ArrayLike, name: str) -> Vec:
-    a = v if isinstance(v, np.ndarray) else np.asarray(v, dtype=np.float64)
+    try:
+        a = v if isinstance(v, np.ndarray) else np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name}: expected a 3-vector of numbers, got {v!r}") from exc
     if a.shape != (3,):
         raise ValueError(f"{name}: expected a 3-vector, got shape {a.shape}")
     if a.dtype != np.float64:
@@ -109,7 +112,7 @@ def _strict_limit(u: Vec, field: RangeField, params: DKBParams) -> Vec:
     cons = field.constraints(
         v_max=params.v_max, d_sf=params.d_sf, d_th=params.d_th, window_rad=params.minima_window_rad
     )
-    v = project(u, cons.rows, params.v_max)
+    v = _project(u, cons.rows, params.v_max)
     limit = params.unobserved_limit_m_s
     if not math.isinf(limit):
         e, r = _unit(v)
@@ -275,13 +278,33 @@ def _project_feasible(u: Vec, rows: Sequence[Row], v_max: float) -> Vec | None:
     violated remaining constraint until none is violated. A projection onto a relaxation that
     satisfies every constraint is the projection onto C.
     """
-    r2 = u[0] * u[0] + u[1] * u[1] + u[2] * u[2]
-    if r2 > v_max * v_max:
+    ux, uy, uz = u
+    r2 = ux * ux + uy * uy + uz * uz
+    vm2 = v_max * v_max
+    if r2 > vm2:
         s = v_max / math.sqrt(r2)
-        v: Vec | None = (u[0] * s, u[1] * s, u[2] * s)
+        vx, vy, vz = ux * s, uy * s, uz * s
     else:
-        v = u
-    working: list[Row] = []
+        vx, vy, vz = ux, uy, uz
+    worst, worst_viol = -1, _FEAS_TOL
+    for i, r in enumerate(rows):
+        viol = r[0] * vx + r[1] * vy + r[2] * vz - r[3]
+        if viol > worst_viol:
+            worst, worst_viol = i, viol
+    if worst < 0:
+        return (vx, vy, vz)
+    # fast path: the projection onto the one most violated plane is often already in C
+    nx, ny, nz, b = rows[worst]
+    t = nx * ux + ny * uy + nz * uz - b
+    px, py, pz = ux - t * nx, uy - t * ny, uz - t * nz
+    if t > 0.0 and px * px + py * py + pz * pz <= vm2:  # u itself violates the plane
+        for r in rows:
+            if r[0] * px + r[1] * py + r[2] * pz - r[3] > _FEAS_TOL:
+                break
+        else:
+            return (px, py, pz)
+    working: list[Row] = [rows[worst]]
+    v = _project_working(u, working, v_max)
     while v is not None:
         worst, worst_viol = -1, _FEAS_TOL
         for i, r in enumerate(rows):
@@ -304,7 +327,11 @@ def project(u: npt.ArrayLike | Vec, rows: Sequence[Row], v_max: float) -> Vec:
     nearer obstacle and balances between them). Never NaN, never an exception.
     """
     a = np.asarray(u, dtype=np.float64).reshape(3)
-    uu: Vec = (float(a[0]), float(a[1]), float(a[2]))
+    return _project((float(a[0]), float(a[1]), float(a[2])), rows, v_max)
+
+
+def _project(uu: Vec, rows: Sequence[Row], v_max: float) -> Vec:
+    """project() for a tuple input (the tick's path)."""
     v = _project_feasible(uu, rows, v_max)
     if v is not None:
         return v

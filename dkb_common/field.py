@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Literal
 
 import numpy as np
@@ -65,11 +66,12 @@ def _check_coverage(coverage_rad: float, where: str) -> float:
 def sliding_min(
     a: FloatArray, half_width: int, *, axis: int = -1, wrap: bool = False
 ) -> FloatArray:
-    """Minimum over the window [i - half_width, i + half_width] along `axis` (van Herk/Gil-Werman).
+    """Minimum over the window [i - half_width, i + half_width] along `axis`.
 
     Outside the array the window sees +inf, or the other end of the array when `wrap`.
+    Doubling: log2(window) vectorised passes.
     """
-    a = np.moveaxis(np.asarray(a, dtype=np.float64), axis, -1)
+    a = np.ascontiguousarray(np.moveaxis(np.asarray(a, dtype=np.float64), axis, -1))
     n = a.shape[-1]
     w = int(half_width)
     if w <= 0 or n == 0:
@@ -77,21 +79,16 @@ def sliding_min(
     length = 2 * w + 1
     if wrap and n > 1:
         reps = -(-w // n)  # enough copies for windows wider than the array
-        left = np.concatenate([a] * reps, axis=-1)[..., -w:]
-        right = np.concatenate([a] * reps, axis=-1)[..., :w]
-        padded = np.concatenate([left, a, right], axis=-1)
+        tiled = np.concatenate([a] * reps, axis=-1) if reps > 1 else a
+        padded = np.concatenate([tiled[..., -w:], a, tiled[..., :w]], axis=-1)
     else:
         pad = np.full((*a.shape[:-1], w), np.inf)
         padded = np.concatenate([pad, a, pad], axis=-1)
-    total = padded.shape[-1]
-    nblocks = -(-total // length)
-    extra = nblocks * length - total
-    if extra:
-        padded = np.concatenate([padded, np.full((*a.shape[:-1], extra), np.inf)], axis=-1)
-    blocks = padded.reshape(*a.shape[:-1], nblocks, length)
-    g = np.minimum.accumulate(blocks, axis=-1).reshape(*a.shape[:-1], -1)
-    h = np.minimum.accumulate(blocks[..., ::-1], axis=-1)[..., ::-1].reshape(*a.shape[:-1], -1)
-    out = np.minimum(h[..., :n], g[..., length - 1 : length - 1 + n])
+    m, span = padded, 1
+    while 2 * span <= length:  # m[i] = min(padded[i : i + 2 span])
+        m = np.minimum(m[..., :-span], m[..., span:])
+        span *= 2
+    out = np.minimum(m[..., :n], m[..., length - span : length - span + n])
     return np.moveaxis(out, -1, axis)
 
 
@@ -133,10 +130,7 @@ class Segment:
     elevation_increment_rad: float = 0.0  # grid only
     # derived, body frame
     valid: BoolArray = field(init=False)
-    directions: FloatArray = field(init=False)  # (N, 3) eta_i
     lambdas: FloatArray = field(init=False)  # (N,) lambda_i; inf = free, nan = invalid
-    _cum_valid: npt.NDArray[np.int64] = field(init=False)
-    _cum_list: list[int] = field(init=False)  # planar/rays prefix counts, as ints for the tick
     _rt: tuple[tuple[float, ...], ...] = field(init=False)  # body -> sensor rotation rows
     _cos_c: float = field(init=False)
     _sin_c: float = field(init=False)
@@ -144,31 +138,57 @@ class Segment:
     def __post_init__(self) -> None:
         flat = self.ranges.reshape(-1)
         valid = flat > 0.0  # rejects nan, -inf, zero, negative; keeps +inf
-        body_dirs = self.sensor_dirs @ self.rotation.T
-        finite = valid & np.isfinite(flat)
-        lambdas = np.where(valid, np.inf, np.nan)
-        directions = body_dirs.copy()
-        if np.any(finite):
-            pts = self.offset + flat[finite, None] * body_dirs[finite]
-            norms = np.linalg.norm(pts, axis=1)
-            ok = norms > 1e-9
-            idx = np.flatnonzero(finite)
-            lambdas[idx] = norms
-            directions[idx[ok]] = pts[ok] / norms[ok, None]
-        if self.kind == "grid":
-            cum = np.zeros((self.ranges.shape[0] + 1, self.ranges.shape[1] + 1), dtype=np.int64)
-            cum[1:, 1:] = np.cumsum(np.cumsum(valid.reshape(self.ranges.shape), 0), 1)
+        free_or_bad = np.where(valid, np.inf, np.nan)
+        finite = valid & (flat < np.inf)
+        if np.any(self.offset):
+            # lambda = |o + r d_body|, with d_body . o = d_sensor . (R^T o)
+            od = self.sensor_dirs @ (self.rotation.T @ self.offset)
+            r0 = np.where(finite, flat, 0.0)
+            o2 = float(self.offset @ self.offset)
+            lam = np.sqrt(np.maximum(r0 * r0 + 2.0 * r0 * od + o2, 0.0))
+            lambdas = np.where(finite, lam, free_or_bad)
         else:
-            cum = np.concatenate([[0], np.cumsum(valid)])
+            lambdas = np.where(finite, flat, free_or_bad)
         object.__setattr__(self, "valid", valid)
-        object.__setattr__(self, "directions", directions)
         object.__setattr__(self, "lambdas", lambdas)
-        object.__setattr__(self, "_cum_valid", cum)
-        object.__setattr__(self, "_cum_list", cum.tolist() if cum.ndim == 1 else [])
         object.__setattr__(self, "_cos_c", math.cos(self.coverage_rad))
         object.__setattr__(self, "_sin_c", math.sin(self.coverage_rad))
         rt = tuple(tuple(float(x) for x in row) for row in self.rotation.T)
         object.__setattr__(self, "_rt", rt)
+
+    def directions_at(self, idx: npt.NDArray[np.int64]) -> FloatArray:
+        """Body-frame bearings eta_i of the rays `idx` (towards the return where there is one)."""
+        d = self.sensor_dirs[idx] @ self.rotation.T
+        if not np.any(self.offset):
+            return d
+        r = self.ranges.reshape(-1)[idx]
+        lam = self.lambdas[idx]
+        ok = np.isfinite(lam) & (lam > 1e-9)
+        pts = self.offset + np.where(ok, r, 0.0)[:, None] * d
+        return np.where(ok[:, None], pts / np.where(ok, lam, 1.0)[:, None], d)
+
+    @cached_property
+    def directions(self) -> FloatArray:
+        """(N, 3) body-frame bearings eta_i."""
+        return self.directions_at(np.arange(self.size))
+
+    @cached_property
+    def _cum_valid(self) -> npt.NDArray[np.int64]:
+        """Prefix counts of valid rays (a summed-area table for a grid)."""
+        if self.kind == "grid":
+            rows, cols = self.ranges.shape
+            cum = np.zeros((rows + 1, cols + 1), dtype=np.int64)
+            cum[1:, 1:] = np.cumsum(np.cumsum(self.valid.reshape(rows, cols), 0), 1)
+            return cum
+        return np.concatenate([[0], np.cumsum(self.valid)])
+
+    @cached_property
+    def _cum_list(self) -> list[int]:
+        return self._cum_valid.tolist() if self.kind != "grid" else []
+
+    def prepare_coverage(self) -> None:
+        """Build the coverage tables now rather than on the first query."""
+        _ = self._cum_valid, self._cum_list
 
     @property
     def size(self) -> int:
@@ -419,7 +439,7 @@ class RangeField:
         rotation: npt.ArrayLike | None = None,
         coverage_rad: float = DEFAULT_COVERAGE_RAD,
     ) -> RangeField:
-        """An azimuth-elevation grid (3-D lidar, depth image): ranges[elevation row, azimuth col]."""
+        """An azimuth-elevation grid (3-D lidar, depth image): ranges[elevation, azimuth]."""
         where = "RangeField.from_grid"
         r = np.asarray(ranges, dtype=np.float64)
         if r.ndim != 2 or r.size == 0:
@@ -537,8 +557,9 @@ class RangeField:
         normals, lambdas = [], []
         for s in self.segments:
             idx = s.local_minima(window_rad, below)
-            normals.append(s.directions[idx])
+            normals.append(s.directions_at(idx))
             lambdas.append(s.lambdas[idx])
+            s.prepare_coverage()
         n = np.concatenate(normals) if normals else np.zeros((0, 3))
         lam = np.concatenate(lambdas) if lambdas else np.zeros(0)
         b = v_max * (lam - d_sf) / d_th
