@@ -579,7 +579,7 @@ def random_clutter(
     *,
     size_min_m: float = 0.2,
     size_max_m: float = 1.0,
-    keep_clear: Sequence[Sequence[float]] = (),
+    keep_clear: Sequence[ArrayLike] = (),
     clear_radius_m: float = 0.8,
     full_height: bool = False,
     walls: str = "none",

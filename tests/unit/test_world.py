@@ -123,7 +123,7 @@ def test_cylinder_side_cap_and_inside() -> None:
     """A pole is hit on its side at d - r, on its top cap from above, and 0 from inside."""
     w = World(name="p", cylinders=(Cylinder(center_xy_m=(2.0, 0.0), radius_m=0.5, z_min_m=0.0,
                                             z_max_m=2.0),))
-    r = w.raycast([0.0, 0.0, 1.0], [[1, 0, 0], [1, 0, 0.5], [0, 1, 0]])
+    r = w.raycast([0.0, 0.0, 1.0], np.array([[1, 0, 0], [1, 0, 0.5], [0, 1, 0]], dtype=float))
     assert r[0] == pytest.approx(1.5)
     assert r[1] == pytest.approx(1.5 * math.hypot(1, 0.5))
     assert math.isinf(r[2])
