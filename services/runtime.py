@@ -1,0 +1,625 @@
+"""The service runtime: one Zenoh session, typed publishers and subscribers from the topology
+table, fixed-rate loops on an injectable clock, a liveliness token, the status queryable and
+clean shutdown on SIGINT/SIGTERM.
+
+Incoming samples are decoded on Zenoh's thread; a DecodeError is counted, logged (rate
+limited) and the sample dropped. Loops run on their own threads and check `stop_event`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import threading
+import time
+import traceback
+from collections import deque
+from collections.abc import Callable
+from types import FrameType, TracebackType
+from typing import Any, Generic, Protocol, TypeVar
+
+import zenoh
+
+from dkb_common import topology
+from dkb_common.config import ServiceIdentity, SessionConfig
+from dkb_common.messages import (
+    ClockSyncReply,
+    ClockSyncRequest,
+    DecodeError,
+    InputCounters,
+    Record,
+    ServiceStatus,
+    decode,
+    encode,
+)
+from dkb_common.timesync import OffsetEstimator, make_reply
+
+M = TypeVar("M", bound=Record)
+log = logging.getLogger("dkb.runtime")
+
+ENCODING = "application/msgpack"
+
+
+# --------------------------------------------------------------------------- clock
+
+
+class Clock(Protocol):
+    """Monotonic time in ns and a stoppable wait; tests pass a fake."""
+
+    def now_ns(self) -> int: ...
+
+    def wait_until_ns(self, deadline_ns: int, stop: threading.Event) -> None: ...
+
+
+class MonotonicClock:
+    """The host's monotonic clock (the time base of every `stamp_ns` this host writes)."""
+
+    def now_ns(self) -> int:
+        return time.monotonic_ns()
+
+    def wait_until_ns(self, deadline_ns: int, stop: threading.Event) -> None:
+        remaining = deadline_ns - time.monotonic_ns()
+        if remaining > 0:
+            stop.wait(remaining / 1e9)
+
+
+# --------------------------------------------------------------------------- session
+
+
+def zenoh_config(cfg: SessionConfig) -> zenoh.Config:
+    """The zenoh.Config for `cfg`: explicit endpoints, multicast scouting as configured."""
+    conf = (
+        zenoh.Config.from_file(cfg.zenoh_config_file) if cfg.zenoh_config_file else zenoh.Config()
+    )
+    conf.insert_json5("mode", json.dumps(cfg.mode))
+    if cfg.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+    if cfg.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    conf.insert_json5("transport/link/tx/lease", json.dumps(cfg.lease_ms))
+    return conf
+
+
+def open_session(cfg: SessionConfig) -> zenoh.Session:
+    return zenoh.open(zenoh_config(cfg))
+
+
+def publisher_qos(t: topology.Topic) -> dict[str, Any]:
+    """declare_publisher keyword arguments for a topic's QoS."""
+    return {
+        "priority": getattr(zenoh.Priority, t.priority.value),
+        "congestion_control": getattr(zenoh.CongestionControl, t.congestion.value),
+        "express": t.express,
+        "reliability": getattr(zenoh.Reliability, t.reliability.value),
+        "encoding": zenoh.Encoding(ENCODING),
+    }
+
+
+# --------------------------------------------------------------------------- logging
+
+
+class RateLimitedLog:
+    """At most one log line per `interval_s` and key; the next line says how many were held."""
+
+    def __init__(self, logger: logging.Logger, interval_s: float = 5.0) -> None:
+        self._logger = logger
+        self._interval_ns = int(interval_s * 1e9)
+        self._last: dict[str, int] = {}
+        self._held: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def warning(self, key: str, text: str, now_ns: int) -> bool:
+        with self._lock:
+            last = self._last.get(key)
+            if last is not None and now_ns - last < self._interval_ns:
+                self._held[key] = self._held.get(key, 0) + 1
+                return False
+            held = self._held.pop(key, 0)
+            self._last[key] = now_ns
+        more = f" ({held} more since last report)" if held else ""
+        self._logger.warning("%s%s", text, more)
+        return True
+
+
+# --------------------------------------------------------------------------- inputs / outputs
+
+
+class Input(Generic[M]):
+    """A subscribed key: decodes samples, counts them and keeps the newest valid message.
+
+    A message from the same source with an older `stamp_ns` than the one held is dropped as
+    out of order (counted in dropped_stale), unless the held one is itself stale.
+    """
+
+    def __init__(
+        self,
+        key: str,
+        msg_type: type[M],
+        clock: Clock,
+        stale_after_ms: float | None,
+        warn: RateLimitedLog,
+        callback: Callable[[M, str], None] | None = None,
+    ) -> None:
+        self.key = key
+        self.msg_type = msg_type
+        self.stale_after_ms = stale_after_ms
+        self._clock = clock
+        self._warn = warn
+        self._callback = callback
+        self._lock = threading.Lock()
+        self._latest: M | None = None
+        self._latest_rx_ns = 0
+        self._stale_counted = False
+        self.received = 0
+        self.invalid = 0
+        self.dropped_stale = 0
+
+    def offer(self, data: bytes, key: str | None = None) -> M | None:
+        """Handle one payload (as the Zenoh callback does); the decoded message or None."""
+        now = self._clock.now_ns()
+        with self._lock:
+            self.received += 1
+        try:
+            msg = decode(data, self.msg_type)
+        except DecodeError as e:
+            with self._lock:
+                self.invalid += 1
+            self._warn.warning(self.key, f"{self.key}: dropped invalid message: {e}", now)
+            return None
+        with self._lock:
+            held = self._latest
+            if (
+                held is not None
+                and getattr(held, "source", None) == getattr(msg, "source", None)
+                and getattr(msg, "stamp_ns", 0) < getattr(held, "stamp_ns", 0)
+                and not self._is_stale(now)
+            ):
+                self.dropped_stale += 1
+                return None
+            self._latest, self._latest_rx_ns, self._stale_counted = msg, now, False
+        if self._callback is not None:
+            try:
+                self._callback(msg, key or self.key)
+            except Exception:  # a bug in one handler must not kill Zenoh's thread
+                self._warn.warning(
+                    f"{self.key}#cb", f"{self.key}: handler failed:\n{traceback.format_exc()}", now
+                )
+        return msg
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self.offer(sample.payload.to_bytes(), str(sample.key_expr))
+
+    def _is_stale(self, now_ns: int, limit_ms: float | None = None) -> bool:
+        limit = self.stale_after_ms if limit_ms is None else limit_ms
+        return limit is not None and (now_ns - self._latest_rx_ns) / 1e6 > limit
+
+    def latest(self) -> M | None:
+        """The newest valid message, however old."""
+        with self._lock:
+            return self._latest
+
+    def fresh(self, max_age_ms: float | None = None) -> M | None:
+        """The newest message if it arrived within `max_age_ms` (default: the topic's limit).
+
+        A message that went stale is counted once in dropped_stale.
+        """
+        now = self._clock.now_ns()
+        with self._lock:
+            if self._latest is None:
+                return None
+            if self._is_stale(now, max_age_ms):
+                if not self._stale_counted:
+                    self.dropped_stale += 1
+                    self._stale_counted = True
+                return None
+            return self._latest
+
+    def age_ms(self) -> float | None:
+        """Milliseconds since the newest valid message arrived (local clock)."""
+        with self._lock:
+            if self._latest is None:
+                return None
+            return max(0.0, (self._clock.now_ns() - self._latest_rx_ns) / 1e6)
+
+    def counters(self) -> InputCounters:
+        age = self.age_ms()
+        with self._lock:
+            return InputCounters(
+                key=self.key,
+                received=self.received,
+                invalid=self.invalid,
+                dropped_stale=self.dropped_stale,
+                last_age_ms=age,
+            )
+
+
+class Output(Generic[M]):
+    """A declared publisher of one topic's message type."""
+
+    def __init__(self, key: str, msg_type: type[M], publisher: zenoh.Publisher) -> None:
+        self.key = key
+        self.msg_type = msg_type
+        self._publisher = publisher
+        self._seq = 0
+        self.sent = 0
+
+    def next_seq(self) -> int:
+        """The next per-publisher sequence number (0, 1, 2, ...)."""
+        s = self._seq
+        self._seq += 1
+        return s
+
+    def put(self, msg: M) -> None:
+        if type(msg) is not self.msg_type:
+            raise TypeError(
+                f"{self.key}: expected {self.msg_type.__name__}, got {type(msg).__name__}"
+            )
+        self._publisher.put(encode(msg))
+        self.sent += 1
+
+
+# --------------------------------------------------------------------------- loops
+
+
+class Loop:
+    """Calls `fn(now_ns)` at `hz` on the clock's grid; a call that runs past its slot counts
+    as one overrun and the missed ticks are skipped (no burst to catch up)."""
+
+    def __init__(
+        self,
+        hz: float,
+        fn: Callable[[int], None],
+        *,
+        clock: Clock,
+        stop: threading.Event,
+        name: str,
+        warn: RateLimitedLog,
+    ) -> None:
+        if not 0.0 < hz <= 100_000.0:
+            raise ValueError(f"hz: {hz} not in (0, 100000]")
+        self.hz = hz
+        self.name = name
+        self.period_ns = round(1e9 / hz)
+        self._fn = fn
+        self._clock = clock
+        self._stop = stop
+        self._warn = warn
+        self._ticks: deque[int] = deque(maxlen=64)
+        self.ticks = 0
+        self.overruns = 0
+        self.errors = 0
+
+    def measured_hz(self) -> float:
+        ticks = list(self._ticks)
+        if len(ticks) < 2 or ticks[-1] <= ticks[0]:
+            return 0.0
+        return (len(ticks) - 1) * 1e9 / (ticks[-1] - ticks[0])
+
+    def run(self) -> None:
+        next_ns = self._clock.now_ns()
+        while not self._stop.is_set():
+            now = self._clock.now_ns()
+            self._ticks.append(now)
+            self.ticks += 1
+            try:
+                self._fn(now)
+            except Exception:  # logged and counted; the loop keeps its rate
+                self.errors += 1
+                self._warn.warning(
+                    f"loop:{self.name}",
+                    f"loop {self.name} failed:\n{traceback.format_exc()}",
+                    self._clock.now_ns(),
+                )
+            next_ns += self.period_ns
+            after = self._clock.now_ns()
+            if after > next_ns:
+                self.overruns += 1
+                next_ns += ((after - next_ns) // self.period_ns + 1) * self.period_ns
+            self._clock.wait_until_ns(next_ns, self._stop)
+
+
+# --------------------------------------------------------------------------- service
+
+
+class Service:
+    """One service process: `publisher`, `subscribe_latest`, `subscribe`, `every`, `run`."""
+
+    def __init__(
+        self,
+        identity: ServiceIdentity,
+        session_config: SessionConfig,
+        *,
+        clock: Clock | None = None,
+        session: zenoh.Session | None = None,
+    ) -> None:
+        self.identity = identity
+        self.session_config = session_config
+        self.clock: Clock = clock or MonotonicClock()
+        self.stop_event = threading.Event()
+        self.log = logging.getLogger(f"dkb.{identity.name}")
+        self.warn = RateLimitedLog(self.log)
+        self.notes: dict[str, str] = {}
+        self._session = session
+        self._owns_session = session is None
+        self._inputs: list[Input[Any]] = []
+        self._loops: list[Loop] = []
+        self._declared: list[Any] = []  # keeps Zenoh entities alive
+        self._started_ns = self.clock.now_ns()
+        self._status_seq = 0
+        self._clock_seq = 0
+        self._lock = threading.Lock()
+
+    # ---- session and keys
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            self._session = open_session(self.session_config)
+        return self._session
+
+    @property
+    def source(self) -> str:
+        return self.identity.source
+
+    def key(self, topic_name: str, *, vehicle: str | None = None, **parts: str) -> str:
+        return topology.key(
+            topic_name, self.identity.fleet, vehicle or self.identity.vehicle, **parts
+        )
+
+    def _typed_topic(self, topic_name: str, msg_type: type[Record]) -> topology.Topic:
+        t = topology.topic(topic_name)
+        if t.kind is not topology.Kind.PUBSUB:
+            raise ValueError(f"topic {topic_name!r} is a {t.kind}, not pub/sub")
+        if t.msg_type is not msg_type:
+            want = t.msg_type.__name__ if t.msg_type else "nothing"
+            raise TypeError(f"topic {topic_name!r} carries {want}, not {msg_type.__name__}")
+        return t
+
+    # ---- pub/sub
+
+    def publisher(
+        self, topic_name: str, *, vehicle: str | None = None, **parts: str
+    ) -> Output[Any]:
+        """A publisher of the topic's declared type, with the QoS of the table."""
+        t = topology.topic(topic_name)
+        if t.kind is not topology.Kind.PUBSUB or t.msg_type is None:
+            raise ValueError(f"topic {topic_name!r} is a {t.kind}, not pub/sub")
+        k = self.key(topic_name, vehicle=vehicle, **parts)
+        pub = self.session.declare_publisher(k, **publisher_qos(t))
+        self._declared.append(pub)
+        return Output(k, t.msg_type, pub)
+
+    def subscribe_latest(
+        self, topic_name: str, msg_type: type[M], *, vehicle: str | None = None, **parts: str
+    ) -> Input[M]:
+        """A latest-value subscription to one concrete key."""
+        t = self._typed_topic(topic_name, msg_type)
+        k = self.key(topic_name, vehicle=vehicle, **parts)
+        return self._subscribe(k, msg_type, t.stale_after_ms, None)
+
+    def subscribe(
+        self,
+        topic_name: str,
+        msg_type: type[M],
+        callback: Callable[[M, str], None],
+        *,
+        vehicle: str | None = None,
+        **parts: str,
+    ) -> Input[M]:
+        """Every valid message, `callback(msg, key)` on Zenoh's thread (keep it short).
+
+        Omitted parts match any chunk (e.g. every sensor's scan).
+        """
+        t = self._typed_topic(topic_name, msg_type)
+        k = topology.key_pattern(
+            topic_name, self.identity.fleet, vehicle or self.identity.vehicle, **parts
+        )
+        return self._subscribe(k, msg_type, t.stale_after_ms, callback)
+
+    def _subscribe(
+        self,
+        k: str,
+        msg_type: type[M],
+        stale_ms: float | None,
+        callback: Callable[[M, str], None] | None,
+    ) -> Input[M]:
+        inp = Input(k, msg_type, self.clock, stale_ms, self.warn, callback)
+        sub = self.session.declare_subscriber(k, inp._on_sample)
+        self._declared.append(sub)
+        self._inputs.append(inp)
+        return inp
+
+    # ---- queries
+
+    def queryable(
+        self,
+        topic_name: str,
+        handler: Callable[[bytes | None], Record],
+        **parts: str,
+    ) -> None:
+        """Answer queries on a declared queryable topic with `handler(payload)`'s message."""
+        t = topology.topic(topic_name)
+        if t.kind is not topology.Kind.QUERYABLE:
+            raise ValueError(f"topic {topic_name!r} is a {t.kind}, not a queryable")
+        k = self.key(topic_name, **parts)
+
+        def on_query(q: zenoh.Query) -> None:
+            try:
+                payload = q.payload.to_bytes() if q.payload is not None else None
+                reply = handler(payload)
+                q.reply(q.key_expr, encode(reply), encoding=zenoh.Encoding(ENCODING))
+            except Exception as e:  # a bad query gets an error reply, never a crash
+                self.warn.warning(k, f"{k}: query failed: {e}", self.clock.now_ns())
+                q.reply_err(str(e)[:200])
+
+        self._declared.append(self.session.declare_queryable(k, on_query))
+
+    def query(
+        self,
+        topic_name: str,
+        reply_type: type[M],
+        *,
+        payload: Record | None = None,
+        timeout_s: float = 1.0,
+        vehicle: str | None = None,
+        **parts: str,
+    ) -> list[M]:
+        """Query a declared queryable; the valid replies (invalid ones are logged, skipped)."""
+        t = topology.topic(topic_name)
+        if t.kind is not topology.Kind.QUERYABLE:
+            raise ValueError(f"topic {topic_name!r} is a {t.kind}, not a queryable")
+        k = self.key(topic_name, vehicle=vehicle, **parts)
+        body = encode(payload) if payload is not None else None
+        out: list[M] = []
+        for r in self.session.get(k, payload=body, timeout=timeout_s):
+            if r.ok is None:
+                continue
+            try:
+                out.append(decode(r.ok.payload.to_bytes(), reply_type))
+            except DecodeError as e:
+                self.warn.warning(f"{k}?", f"{k}: invalid reply: {e}", self.clock.now_ns())
+        return out
+
+    def serve_clock(self) -> None:
+        """Answer ClockSyncRequests on `clock` (run it on the vehicle)."""
+
+        def handle(payload: bytes | None) -> ClockSyncReply:
+            t2 = self.clock.now_ns()
+            if payload is None:
+                raise DecodeError("clock: query without ClockSyncRequest payload")
+            req = decode(payload, ClockSyncRequest)
+            return make_reply(req, source=self.source, t2_ns=t2, t3_ns=self.clock.now_ns())
+
+        self.queryable("clock", handle)
+
+    def sync_clock(
+        self, estimator: OffsetEstimator, *, vehicle: str | None = None, timeout_s: float = 0.5
+    ) -> bool:
+        """One NTP-style exchange with the vehicle's clock queryable; True if a sample was added."""
+        with self._lock:
+            seq = self._clock_seq
+            self._clock_seq += 1
+        req = ClockSyncRequest(source=self.source, seq=seq, t1_ns=self.clock.now_ns())
+        k = self.key("clock", vehicle=vehicle)
+        for r in self.session.get(k, payload=encode(req), timeout=timeout_s):
+            t4 = self.clock.now_ns()
+            if r.ok is None:
+                continue
+            try:
+                reply = decode(r.ok.payload.to_bytes(), ClockSyncReply)
+            except DecodeError as e:
+                self.warn.warning(f"{k}?", f"{k}: invalid reply: {e}", t4)
+                continue
+            return estimator.add_reply(req, reply, t4)
+        return False
+
+    # ---- loops and status
+
+    def every(self, hz: float, fn: Callable[[int], None], name: str | None = None) -> Loop:
+        """Run `fn(now_ns)` at `hz` once `run()` starts."""
+        loop = Loop(
+            hz,
+            fn,
+            clock=self.clock,
+            stop=self.stop_event,
+            name=name or f"loop{len(self._loops)}",
+            warn=self.warn,
+        )
+        self._loops.append(loop)
+        return loop
+
+    def status(self) -> ServiceStatus:
+        now = self.clock.now_ns()
+        with self._lock:
+            seq = self._status_seq
+            self._status_seq += 1
+        notes = dict(self.notes)
+        for lp in self._loops:
+            notes[f"loop.{lp.name}"] = (
+                f"hz={lp.measured_hz():.1f} ticks={lp.ticks} overruns={lp.overruns} "
+                f"errors={lp.errors}"
+            )
+        return ServiceStatus(
+            service=self.identity.name,
+            source=self.source,
+            seq=seq,
+            stamp_ns=max(0, now),
+            uptime_s=max(0.0, (now - self._started_ns) / 1e9),
+            loop_hz=self._loops[0].measured_hz() if self._loops else 0.0,
+            overruns=sum(lp.overruns for lp in self._loops),
+            inputs=tuple(i.counters() for i in self._inputs),
+            notes=notes,
+        )
+
+    # ---- lifecycle
+
+    def start(self) -> None:
+        """Declare the liveliness token and the status queryable."""
+        token = self.session.liveliness().declare_token(self.key("svc", service=self.identity.name))
+        self._declared.append(token)
+        self.queryable("status", lambda _payload: self.status(), service=self.identity.name)
+        self.log.info(
+            "started %s as %s", self.identity.name, self.key("svc", service=self.identity.name)
+        )
+
+    def stop(self) -> None:
+        self.stop_event.set()
+
+    def run(self) -> int:
+        """Start, run every loop on its own thread until stop (or SIGINT/SIGTERM), close."""
+        old: dict[int, Any] = {}
+        if threading.current_thread() is threading.main_thread():
+
+            def on_signal(signum: int, _frame: FrameType | None) -> None:
+                self.log.info("signal %d: stopping", signum)
+                self.stop_event.set()
+
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                old[sig] = signal.signal(sig, on_signal)
+        threads = [
+            threading.Thread(target=lp.run, name=f"{self.identity.name}:{lp.name}", daemon=True)
+            for lp in self._loops
+        ]
+        try:
+            self.start()
+            for th in threads:
+                th.start()
+            while not self.stop_event.wait(0.5):
+                if threads and not any(th.is_alive() for th in threads):
+                    break
+        finally:
+            self.stop_event.set()
+            for th in threads:
+                if th.is_alive():
+                    th.join(timeout=2.0)
+            self.close()
+            for signum, handler in old.items():
+                signal.signal(signum, handler)
+        return 0
+
+    def close(self) -> None:
+        self.stop_event.set()
+        for obj in reversed(self._declared):
+            undeclare = getattr(obj, "undeclare", None)
+            if undeclare is not None:
+                try:
+                    undeclare()
+                except Exception as e:  # closing must go on whatever one entity does
+                    self.log.debug("undeclare failed: %s", e)
+        self._declared.clear()
+        if self._session is not None and self._owns_session:
+            self._session.close()  # type: ignore[no-untyped-call]
+            self._session = None
+
+    def __enter__(self) -> Service:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
