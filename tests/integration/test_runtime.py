@@ -202,7 +202,9 @@ def test_cli_unknown_service(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     args = _args(tmp_path, BASE)
     args.service = "nosuch"
     assert run_cli.run(args) == 2
-    assert "unknown service 'nosuch' (known: echo" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "unknown service 'nosuch' (known: " in err
+    assert "echo" in err.split("known: ")[1]
 
 
 def test_cli_missing_file_subprocess(tmp_path: Path) -> None:

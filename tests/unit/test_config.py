@@ -8,6 +8,7 @@ from typing import Literal
 
 import pytest
 
+from dkb_common import config
 from dkb_common.config import (
     ConfigError,
     ServiceConfig,
@@ -219,8 +220,9 @@ def test_config_from_dict() -> None:
         config_from_dict(ServiceIdentity, {"fleet": "f", "vehicle": "v"}, "here")
 
 
-def test_registry() -> None:
+def test_registry(monkeypatch: pytest.MonkeyPatch) -> None:
     """register_service records name, config class and run function; duplicates must agree."""
+    monkeypatch.setattr(config, "_REGISTRY", {})  # leave the real registry untouched
 
     def run(cfg: DemoConfig) -> int:
         return 0
