@@ -19,11 +19,12 @@ import numpy as np
 import pytest
 import zenoh
 
-from dkb_common.config import SessionConfig
+from dkb_common.config import ServiceIdentity, SessionConfig
 from dkb_common.messages import ServiceStatus, VehicleState, decode, encode
+from dkb_common.timesync import OffsetEstimator
 from dkb_common.topology import key, key_pattern
 from services import run_cli
-from services.runtime import Input, Loop, RateLimitedLog, zenoh_config
+from services.runtime import Input, Loop, RateLimitedLog, Service, zenoh_config
 
 ROOT = Path(__file__).resolve().parents[2]
 RUN_CLI = "import sys; from services.run_cli import main; sys.exit(main())"
@@ -324,3 +325,60 @@ def test_echo_end_to_end(echo: Echo, client: zenoh.Session) -> None:
         assert "dropped invalid message" in err
     finally:
         watcher.undeclare()  # type: ignore[no-untyped-call]
+
+
+@pytest.fixture
+def service_pair() -> Iterator[tuple[Service, Service]]:
+    port = free_port()
+    vehicle = Service(
+        ServiceIdentity(fleet="t", vehicle="v1", name="executor"),
+        SessionConfig(listen=(f"tcp/127.0.0.1:{port}",)),
+    )
+    base = Service(
+        ServiceIdentity(fleet="t", vehicle="v1", name="boundary"),
+        SessionConfig(connect=(f"tcp/127.0.0.1:{port}",)),
+    )
+    try:
+        yield vehicle, base
+    finally:
+        base.close()
+        vehicle.close()
+
+
+@pytest.mark.integration
+def test_clock_sync_and_typed_pubsub(service_pair: tuple[Service, Service]) -> None:
+    """Clock exchange over Zenoh gives a near-zero offset on one host; pub/sub is typed."""
+    vehicle, base = service_pair
+    vehicle.serve_clock()
+    vehicle.start()
+    est = OffsetEstimator()
+    deadline = time.monotonic() + TIMEOUT_S
+    while est.estimate(base.clock.now_ns()) is None and time.monotonic() < deadline:
+        base.sync_clock(est)  # the first exchanges may go out before the link is up
+    for _ in range(5):
+        assert base.sync_clock(est)
+    e = est.estimate(base.clock.now_ns())
+    assert e is not None and e.samples >= 5
+    assert abs(e.offset_ns) <= e.uncertainty_ns  # both read the same monotonic clock
+
+    got: list[tuple[VehicleState, str]] = []
+    arrived = threading.Event()
+
+    def on_state(msg: VehicleState, k: str) -> None:
+        got.append((msg, k))
+        arrived.set()
+
+    base.subscribe("state", VehicleState, on_state)
+    pub = vehicle.publisher("state")
+    with pytest.raises(TypeError, match="expected VehicleState"):
+        pub.put(vehicle.status())
+    deadline = time.monotonic() + TIMEOUT_S
+    while not arrived.is_set() and time.monotonic() < deadline:  # until the route is up
+        pub.put(_state(pub.next_seq(), vehicle.clock.now_ns()))
+        arrived.wait(0.05)
+    assert got and got[0][1] == key("state", "t", "v1")
+
+    (status,) = base.query("status", ServiceStatus, service="executor")
+    assert status.service == "executor"
+    with pytest.raises(TypeError, match="carries VehicleState"):
+        base.subscribe_latest("state", ServiceStatus)
