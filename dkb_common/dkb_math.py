@@ -253,11 +253,83 @@ def _subsets_with_last(m: int) -> list[tuple[int, ...]]:
     return cached
 
 
+def _circle_point(u: Vec, row: Row, v_max: float) -> Vec | None:
+    """The point of the circle {n.v = b, |v| = v_max} nearest to u (None if they miss)."""
+    nx, ny, nz, b = row
+    if abs(b) > v_max:
+        return None
+    un = nx * u[0] + ny * u[1] + nz * u[2]
+    wx, wy, wz = u[0] - un * nx, u[1] - un * ny, u[2] - un * nz
+    wr = math.sqrt(wx * wx + wy * wy + wz * wz)
+    if wr == 0.0:  # u along n: every circle point is nearest; take one
+        a = (1.0, 0.0, 0.0) if abs(nx) < 0.9 else (0.0, 1.0, 0.0)
+        (wx, wy, wz), wr = _unit(_cross((nx, ny, nz), a))
+    rad = math.sqrt(max(v_max * v_max - b * b, 0.0)) / wr
+    return (b * nx + rad * wx, b * ny + rad * wy, b * nz + rad * wz)
+
+
+def _project_one(u: Vec, row: Row, v_max: float) -> Vec | None:
+    """Projection onto the ball and one half-space whose plane is active."""
+    nx, ny, nz, b = row
+    t = nx * u[0] + ny * u[1] + nz * u[2] - b
+    p = (u[0] - t * nx, u[1] - t * ny, u[2] - t * nz)
+    if p[0] * p[0] + p[1] * p[1] + p[2] * p[2] <= v_max * v_max * (1.0 + 1e-12):
+        return p
+    return _circle_point(u, row, v_max)
+
+
+def _project_two(u: Vec, old: Row, new: Row, v_max: float) -> Vec | None:
+    """Projection onto the ball and two half-spaces, the plane of `new` active."""
+    vm2 = v_max * v_max
+    lim = vm2 * (1.0 + 1e-12) + _FEAS_TOL
+    ox, oy, oz, ob = old
+    nx, ny, nz, nb = new
+    ux, uy, uz = u
+    # on the plane of `new` alone: its projection, else the circle where it meets the sphere
+    t = nx * ux + ny * uy + nz * uz - nb
+    px, py, pz = ux - t * nx, uy - t * ny, uz - t * nz
+    p_in_ball = px * px + py * py + pz * pz <= lim
+    p_meets_old = ox * px + oy * py + oz * pz - ob <= _FEAS_TOL
+    if p_in_ball and p_meets_old:
+        return (px, py, pz)
+    best: Vec | None = None
+    best_d = math.inf
+    if not p_in_ball and p_meets_old:
+        c = _circle_point(u, new, v_max)
+        if c is not None and ox * c[0] + oy * c[1] + oz * c[2] - ob <= _FEAS_TOL:
+            best, best_d = c, (c[0] - ux) ** 2 + (c[1] - uy) ** 2 + (c[2] - uz) ** 2
+    # on the line where both planes meet, inside the ball or on the sphere
+    dx, dy, dz = oy * nz - oz * ny, oz * nx - ox * nz, ox * ny - oy * nx
+    dr = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if dr < 1e-9:
+        return best
+    dx, dy, dz = dx / dr, dy / dr, dz / dr
+    cos_on = ox * nx + oy * ny + oz * nz
+    det = 1.0 - cos_on * cos_on
+    alpha, beta = (ob - cos_on * nb) / det, (nb - cos_on * ob) / det
+    qx, qy, qz = alpha * ox + beta * nx, alpha * oy + beta * ny, alpha * oz + beta * nz
+    q2 = qx * qx + qy * qy + qz * qz
+    if q2 > lim:
+        return best
+    s = (ux - qx) * dx + (uy - qy) * dy + (uz - qz) * dz
+    half = math.sqrt(max(vm2 - q2, 0.0))
+    s = max(-half, min(half, s))  # the nearest point of the chord
+    c = (qx + s * dx, qy + s * dy, qz + s * dz)
+    d = (c[0] - ux) ** 2 + (c[1] - uy) ** 2 + (c[2] - uz) ** 2
+    if d < best_d:
+        best = c
+    return best
+
+
 def _project_working(u: Vec, working: Sequence[Row], v_max: float) -> Vec | None:
     """Projection of u onto { |v| <= v_max } and the `working` half-spaces, the newest active.
 
     The previous projection violated the newest constraint, so the new one lies on its plane.
     """
+    if len(working) == 1:
+        return _project_one(u, working[0], v_max)
+    if len(working) == 2:
+        return _project_two(u, working[0], working[1], v_max)
     best: Vec | None = None
     best_d = math.inf
     ux, uy, uz = u

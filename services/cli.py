@@ -12,6 +12,7 @@ from collections.abc import Sequence
 #   run(args: argparse.Namespace) -> int
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "paper": ("services.paper_cli", "the paper's simulation (section II-E, Fig. 6 and 7)"),
+    "run": ("services.run_cli", "run one dkb service from a TOML config"),
 }
 
 
