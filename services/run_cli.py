@@ -29,6 +29,13 @@ EXIT_USAGE = 2
 # service name -> module that registers it (imported on demand)
 SERVICE_MODULES: dict[str, str] = {
     "echo": "services.run_cli",
+    "sensor_publisher": "services.onboard.sensor_publisher",
+    "velocity_executor": "services.onboard.velocity_executor",
+    "boundary": "services.base.boundary_service",
+    "joystick": "services.base.joystick",
+    "vehicle_sim": "services.sim.vehicle_sim",
+    "laser_sim": "services.sim.laser_sim",
+    "haptic_sim": "services.sim.haptic_sim",
 }
 
 
