@@ -218,4 +218,4 @@ def wait_alive(
                     raise TimeoutError(f"services not alive after {timeout_s} s: {missing}")
                 cond.wait(timeout=min(remaining, 0.2))
     finally:
-        sub.undeclare()
+        sub.undeclare()  # type: ignore[no-untyped-call]
