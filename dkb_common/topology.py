@@ -194,6 +194,11 @@ def key_pattern(topic_name: str, fleet: str = "*", vehicle: str = "*", **parts: 
     return _build(topic_name, fleet, vehicle, parts, wildcard=True)
 
 
+def vehicle_pattern(fleet: str, vehicle: str) -> str:
+    """Every key of one vehicle (what a flight recorder subscribes to)."""
+    return f"{PREFIX}/{_chunk(fleet, 'fleet', True)}/{_chunk(vehicle, 'vehicle', True)}/**"
+
+
 @dataclass(frozen=True, kw_only=True)
 class ParsedKey:
     topic: Topic

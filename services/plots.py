@@ -8,8 +8,13 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.patches import Circle, Rectangle
 
+from dkb_common.flight_record import Series
 from dkb_common.paper_sim import PaperSimResult
+from dkb_common.world import load_world
+from services.flight import FlightConfig
 
 
 def plot_paper_sim(result: PaperSimResult, path: Path) -> None:
@@ -45,4 +50,59 @@ def plot_paper_sim(result: PaperSimResult, path: Path) -> None:
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_flight(s: Series, cfg: FlightConfig, path: Path) -> None:
+    """Fig. 12/13 style: pilot input, set point and velocity per axis; clearance vs d_sf; map."""
+    axes_idx = (0,) if cfg.scenario == "A" else (0, 1)
+    names = "xyz"
+    fig = plt.figure(figsize=(12.0, 2.3 * (len(axes_idx) + 1) + 0.6))
+    grid = fig.add_gridspec(len(axes_idx) + 1, 2, width_ratios=(2.2, 1.0))
+    first = None
+    for row, i in enumerate(axes_idx):
+        ax = fig.add_subplot(grid[row, 0], sharex=first)
+        first = first or ax
+        ax.plot(s.haptic_t, s.pilot_input_m_s[:, i], "r--", lw=1.0, label="pilot input $k_1 f$")
+        ax.plot(s.cmd_t, s.setpoint_body_m_s[:, i], "b--", lw=1.0, label="set point $v_{ref}$")
+        ax.plot(s.state_t, s.velocity_body_m_s[:, i], "g--", lw=1.0, label="vehicle velocity")
+        ax.set_ylabel(f"{names[i]} (m/s, body)")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="upper right", fontsize=7, ncol=3)
+    ax_c = fig.add_subplot(grid[len(axes_idx), 0], sharex=first)
+    clr = np.where(np.isfinite(s.clearance_m), s.clearance_m, np.nan)
+    ax_c.plot(s.truth_t, clr, "k-", lw=1.0, label="clearance")
+    ax_c.axhline(cfg.d_sf_m, color="r", lw=1.0, label=f"$d_{{sf}}$ = {cfg.d_sf_m} m")
+    ax_c.axhline(cfg.vehicle_radius_m, color="r", lw=0.8, ls=":",
+                 label=f"vehicle radius {cfg.vehicle_radius_m} m")
+    ax_c.set_ylim(0.0, max(2.5, cfg.d_sf_m + cfg.d_th_m))
+    ax_c.set_xlabel("time (s)")
+    ax_c.set_ylabel("clearance (m)")
+    ax_c.grid(True, alpha=0.3)
+    ax_c.legend(loc="upper right", fontsize=7, ncol=3)
+    ax_m = fig.add_subplot(grid[:, 1])
+    world = load_world(cfg.world_name())
+    for b in world.boxes:
+        ax_m.add_patch(Rectangle((b.min_m[0], b.min_m[1]), b.max_m[0] - b.min_m[0],
+                                 b.max_m[1] - b.min_m[1], color="0.55"))
+    for c in world.cylinders:
+        ax_m.add_patch(Circle(c.center_xy_m, c.radius_m, color="0.55"))
+    if len(s.position_m):
+        ax_m.plot(s.position_m[:, 0], s.position_m[:, 1], "b-", lw=1.0, label="path")
+        ax_m.plot(*s.position_m[0, :2], "go", ms=5, label="start")
+    wps = np.array([w.position_m for w in world.waypoints]).reshape(-1, 3)
+    if len(wps):
+        ax_m.plot(wps[:, 0], wps[:, 1], "rx", ms=6, label="waypoints")
+    ax_m.set_xlim(world.bounds_min_m[0] - 0.2, world.bounds_max_m[0] + 0.2)
+    ax_m.set_ylim(world.bounds_min_m[1] - 0.2, world.bounds_max_m[1] + 0.2)
+    ax_m.set_aspect("equal")
+    ax_m.set_xlabel("x north (m)")
+    ax_m.set_ylabel("y west (m)")
+    ax_m.legend(loc="upper right", fontsize=7)
+    ax_m.grid(True, alpha=0.3)
+    fig.suptitle(f"Scenario {cfg.scenario} ({cfg.mode} mode): $v_{{max}}$={cfg.v_max_m_s}, "
+                 f"$d_{{th}}$={cfg.d_th_m}, $d_{{sf}}$={cfg.d_sf_m}", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
     plt.close(fig)

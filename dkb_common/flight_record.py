@@ -1,0 +1,174 @@
+"""A flight record (every message seen on the vehicle's keys) and the report made from it.
+
+The record is a msgpack stream of `[receive_ns, key, payload]` entries, the payload exactly as
+it travelled, so a flight can be replayed, decoded again and re-plotted.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import msgpack
+import numpy as np
+import numpy.typing as npt
+
+from dkb_common.messages import (
+    DecodeError,
+    HapticState,
+    Record,
+    SimTruth,
+    VehicleState,
+    VelocitySetpoint,
+    decode_any,
+)
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class RecordWriter:
+    """Appends `[receive_ns, key, payload]` entries to a binary file."""
+
+    def __init__(self, fh: IO[bytes]) -> None:
+        self._fh = fh
+        self._packer = msgpack.Packer(use_bin_type=True)
+        self.count = 0
+
+    def write(self, receive_ns: int, key: str, payload: bytes) -> None:
+        self._fh.write(self._packer.pack([receive_ns, key, payload]))
+        self.count += 1
+
+
+def read_record(path: Path) -> Iterator[tuple[int, str, bytes]]:
+    """The raw entries of a record file, in the order they were received."""
+    with path.open("rb") as fh:
+        for entry in msgpack.Unpacker(fh, raw=False, max_buffer_size=64 << 20):
+            if (
+                isinstance(entry, list)
+                and len(entry) == 3
+                and isinstance(entry[0], int)
+                and isinstance(entry[1], str)
+                and isinstance(entry[2], bytes)
+            ):
+                yield entry[0], entry[1], entry[2]
+
+
+def decode_entries(
+    entries: Iterable[tuple[int, str, bytes]],
+) -> tuple[list[tuple[int, str, Record]], int]:
+    """Decoded messages and the number of entries that were not valid messages."""
+    out: list[tuple[int, str, Record]] = []
+    bad = 0
+    for t, k, payload in entries:
+        try:
+            out.append((t, k, decode_any(payload)))
+        except DecodeError:
+            bad += 1
+    return out, bad
+
+
+@dataclass(frozen=True)
+class Series:
+    """Time series of one flight, times in seconds from the flight start."""
+
+    truth_t: FloatArray
+    position_m: FloatArray  # (n, 3) world
+    clearance_m: FloatArray
+    collision: npt.NDArray[np.bool_]
+    cmd_t: FloatArray
+    setpoint_body_m_s: FloatArray  # (n, 3)
+    boundary_active: npt.NDArray[np.bool_]
+    haptic_t: FloatArray
+    pilot_input_m_s: FloatArray  # k1 * pilot force, (n, 3) body
+    state_t: FloatArray
+    velocity_body_m_s: FloatArray  # (n, 3)
+
+
+def _stack(rows: list[Any], width: int) -> FloatArray:
+    return np.array(rows, dtype=np.float64).reshape(-1, width)
+
+
+def series(messages: Iterable[tuple[int, str, Record]], *, t0_ns: int, k1: float) -> Series:
+    """Split a decoded record into the series the report and the plots use."""
+    tt, pos, clr, col = [], [], [], []
+    ct, sp, act = [], [], []
+    ht, pin = [], []
+    st, vel = [], []
+    for _, _, m in messages:
+        if isinstance(m, SimTruth):
+            tt.append((m.stamp_ns - t0_ns) / 1e9)
+            pos.append(m.position_world_m)
+            clr.append(m.clearance_m)
+            col.append(m.collision)
+        elif isinstance(m, VelocitySetpoint):
+            ct.append((m.stamp_ns - t0_ns) / 1e9)
+            sp.append(m.vel_body_m_s)
+            act.append(m.boundary_active)
+        elif isinstance(m, HapticState):
+            ht.append((m.stamp_ns - t0_ns) / 1e9)
+            pin.append(np.asarray(m.force_n) * k1)
+        elif isinstance(m, VehicleState):
+            st.append((m.stamp_ns - t0_ns) / 1e9)
+            vel.append(m.velocity_body_m_s)
+
+    def order(t: list[float], *cols: Any) -> tuple[FloatArray, ...]:
+        idx = np.argsort(np.array(t, dtype=np.float64), kind="stable")
+        return (np.array(t, dtype=np.float64)[idx], *(np.asarray(c)[idx] for c in cols))
+
+    truth_t, pos_a, clr_a, col_a = order(tt, _stack(pos, 3), clr, col)
+    cmd_t, sp_a, act_a = order(ct, _stack(sp, 3), act)
+    haptic_t, pin_a = order(ht, _stack(pin, 3))
+    state_t, vel_a = order(st, _stack(vel, 3))
+    return Series(
+        truth_t=truth_t,
+        position_m=pos_a.reshape(-1, 3),
+        clearance_m=clr_a.astype(np.float64),
+        collision=col_a.astype(bool),
+        cmd_t=cmd_t,
+        setpoint_body_m_s=sp_a.reshape(-1, 3),
+        boundary_active=act_a.astype(bool),
+        haptic_t=haptic_t,
+        pilot_input_m_s=pin_a.reshape(-1, 3),
+        state_t=state_t,
+        velocity_body_m_s=vel_a.reshape(-1, 3),
+    )
+
+
+def _active_time(t: FloatArray, active: npt.NDArray[np.bool_]) -> float:
+    if t.size < 2:
+        return 0.0
+    dt = np.diff(t)
+    dt = np.minimum(dt, 0.5)  # a gap in the record does not count as time with the boundary on
+    return float(np.sum(dt[active[:-1]]))
+
+
+def summarize(s: Series, *, d_sf_m: float, vehicle_radius_m: float) -> dict[str, Any]:
+    """The figures of a flight: collisions, clearances, time with the boundary active."""
+    collisions = 0
+    if s.collision.size:
+        starts = s.collision & ~np.concatenate([[False], s.collision[:-1]])
+        collisions = int(starts.sum())
+    finite = s.clearance_m[np.isfinite(s.clearance_m)]
+    min_clear = float(finite.min()) if finite.size else math.inf
+    first_active = float(s.cmd_t[np.argmax(s.boundary_active)]) if s.boundary_active.any() else None
+    speeds = np.linalg.norm(s.setpoint_body_m_s, axis=1) if s.cmd_t.size else np.zeros(0)
+    dist = float(np.sum(np.linalg.norm(np.diff(s.position_m, axis=0), axis=1))) if len(
+        s.position_m
+    ) > 1 else 0.0
+    span = float(s.cmd_t[-1] - s.cmd_t[0]) if s.cmd_t.size > 1 else 0.0
+    return {
+        "collisions": collisions,
+        "min_clearance_m": round(min_clear, 4),
+        "d_sf_m": d_sf_m,
+        "vehicle_radius_m": vehicle_radius_m,
+        "min_clearance_minus_d_sf_m": round(min_clear - d_sf_m, 4),
+        "boundary_active_s": round(_active_time(s.cmd_t, s.boundary_active), 3),
+        "boundary_first_active_s": None if first_active is None else round(first_active, 3),
+        "setpoints": int(s.cmd_t.size),
+        "setpoint_rate_hz": round((s.cmd_t.size - 1) / span, 1) if span > 0 else 0.0,
+        "max_setpoint_m_s": round(float(speeds.max()), 4) if speeds.size else 0.0,
+        "distance_flown_m": round(dist, 3),
+    }

@@ -1,0 +1,327 @@
+"""A full simulated teleoperation flight: every service as its own process on loopback.
+
+    vehicle_sim (MAVLink autopilot + physics) <- velocity_executor (onboard)
+    laser_sim (SCIP 2.0 over TCP)             <- sensor_publisher (onboard)
+    boundary, joystick (base station)         <- haptic_sim (UDP device + pilot model)
+
+The flight process runs a Zenoh router on loopback that every service connects to, records
+every message on the vehicle's keys, and ends every process it started, also on Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import zenoh
+
+from dkb_common.flight_record import RecordWriter
+from dkb_common.messages import ServiceStatus
+from dkb_common.topology import vehicle_pattern
+from dkb_common.world import World, load_world
+from services.launch import Launcher, free_port, router_config, wait_alive
+
+log = logging.getLogger("dkb.flight")
+
+Scenario = Literal["A", "B"]
+SERVICES = (
+    "vehicle_sim",
+    "laser_sim",
+    "velocity_executor",
+    "sensor_publisher",
+    "boundary",
+    "joystick",
+    "haptic_sim",
+)
+BASE_STATION = ("boundary", "joystick")
+
+
+@dataclass(frozen=True, kw_only=True)
+class FlightConfig:
+    """One simulated flight. Lengths in metres, speeds in m/s."""
+
+    scenario: Scenario = "B"
+    mode: Literal["strict", "paper"] = "strict"
+    duration_s: float | None = None  # None: the scenario's own (A: all attempts; B: course)
+    out_dir: Path = Path("out/sim")
+    fleet: str = "sim"
+    vehicle: str = "v1"
+    flavour: Literal["ardupilot", "px4"] = "ardupilot"
+    d_sf_m: float = 0.6
+    d_th_m: float = 1.0
+    v_max_m_s: float = 0.5
+    k1: float = 0.1
+    k2: float = 0.1
+    vehicle_radius_m: float = 0.3
+    tau_s: float = 0.25
+    a_max_m_s2: float = 2.0
+    range_noise_m: float = 0.0
+    head_on_only: bool = False  # scenario A: every attempt straight at the wall
+    world: str | None = None  # a world file instead of the scenario's
+    startup_timeout_s: float = 40.0
+
+    def __post_init__(self) -> None:
+        if self.scenario not in ("A", "B"):
+            raise ValueError(f"scenario: expected A or B, got {self.scenario!r}")
+        if self.mode not in ("strict", "paper"):
+            raise ValueError(f"mode: expected strict or paper, got {self.mode!r}")
+        if self.duration_s is not None and not (0 < self.duration_s <= 3600):
+            raise ValueError(f"duration_s: must be in (0, 3600], got {self.duration_s!r}")
+        for name in ("d_sf_m", "d_th_m", "v_max_m_s", "k1", "k2", "vehicle_radius_m",
+                     "startup_timeout_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: must be finite and > 0, got {v!r}")
+        if self.vehicle_radius_m >= self.d_sf_m:
+            raise ValueError("vehicle_radius_m: d_sf_m must include the vehicle radius")
+
+    def world_name(self) -> str:
+        return self.world or self.scenario
+
+
+@dataclass
+class FlightResult:
+    config: FlightConfig
+    t0_ns: int
+    t1_ns: int
+    record_path: Path
+    entries: int
+    completed: bool
+    pilot_notes: dict[str, str]
+    statuses: dict[str, ServiceStatus] = field(default_factory=dict)
+    interrupted: bool = False
+    exit_codes: dict[str, int | None] = field(default_factory=dict)
+
+
+def _session(router_port: int, listen_port: int) -> dict[str, Any]:
+    return {
+        "mode": "peer",
+        "connect": [f"tcp/127.0.0.1:{router_port}"],
+        "listen": [f"tcp/127.0.0.1:{listen_port}"],
+        "multicast_scouting": False,
+    }
+
+
+def _pilot_table(cfg: FlightConfig, world: World) -> dict[str, Any]:
+    if cfg.scenario == "A":
+        table: dict[str, Any] = {"k1_m_s_per_n": cfg.k1}
+        if cfg.head_on_only:
+            table["angles_deg"] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        return {"pilot": "wall_attempts", "pilot_params": table}
+    return {"pilot": "waypoint_course", "pilot_params": {"k1_m_s_per_n": cfg.k1}}
+
+
+def service_configs(cfg: FlightConfig, ports: Mapping[str, int]) -> dict[str, dict[str, Any]]:
+    """The config of every service of the flight (what `dkb run` reads from TOML)."""
+    world_ref = cfg.world_name()
+    world = load_world(world_ref)
+    ident = {"fleet": cfg.fleet, "vehicle": cfg.vehicle}
+    r = ports["router"]
+
+    def base(name: str) -> dict[str, Any]:
+        return {"identity": dict(ident), "session": _session(r, ports[f"zenoh_{name}"])}
+
+    pilot = _pilot_table(cfg, world)
+    return {
+        "vehicle_sim": {
+            **base("vehicle_sim"),
+            "port": ports["mavlink"],
+            "flavour": cfg.flavour,
+            "world": world_ref,
+            "vehicle_radius_m": cfg.vehicle_radius_m,
+            "tau_s": cfg.tau_s,
+            "a_max_m_s2": cfg.a_max_m_s2,
+        },
+        "laser_sim": {
+            **base("laser_sim"),
+            "port": ports["scip"],
+            "world": world_ref,
+            "range_noise_m": cfg.range_noise_m,
+        },
+        "velocity_executor": {
+            **base("velocity_executor"),
+            "mavlink_url": f"udpout:127.0.0.1:{ports['mavlink']}",
+            "flavour": cfg.flavour,
+        },
+        "sensor_publisher": {
+            **base("sensor_publisher"),
+            "laser": [
+                {
+                    "sensor_id": "laser",
+                    "target": f"tcp://127.0.0.1:{ports['scip']}",
+                    "mount_offset_m": [0.05, 0.0, 0.1],
+                    "mount_rpy_deg": [0.0, 0.0, 0.0],
+                }
+            ],
+        },
+        "boundary": {
+            **base("boundary"),
+            "dkb": {
+                "v_max_m_s": cfg.v_max_m_s,
+                "d_sf_m": cfg.d_sf_m,
+                "d_th_m": cfg.d_th_m,
+                "mode": cfg.mode,
+            },
+        },
+        "joystick": {
+            **base("joystick"),
+            "k1": cfg.k1,
+            "k2": cfg.k2,
+            "device": {"kind": "udp", "host": "127.0.0.1", "port": ports["haptic"]},
+        },
+        "haptic_sim": {
+            **base("haptic_sim"),
+            "port": ports["haptic"],
+            "world": world_ref,
+            **pilot,
+        },
+    }
+
+
+def allocate_ports() -> dict[str, int]:
+    ports = {"router": free_port(), "mavlink": free_port("udp"), "scip": free_port(),
+             "haptic": free_port("udp")}
+    for name in SERVICES:
+        ports[f"zenoh_{name}"] = free_port()
+    return ports
+
+
+class Flight:
+    """Runs one flight; use as a context manager so every process is always ended."""
+
+    def __init__(self, cfg: FlightConfig, *, clock: Callable[[], int] = time.monotonic_ns) -> None:
+        self.cfg = cfg
+        self.clock = clock
+        self.out_dir = Path(cfg.out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.ports = allocate_ports()
+        self.configs = service_configs(cfg, self.ports)
+        self.launcher = Launcher(self.out_dir / "services")
+        self.record_path = self.out_dir / "record.msgpack"
+        self._record_fh = self.record_path.open("wb")
+        self._writer = RecordWriter(self._record_fh)
+        self._lock = threading.Lock()
+        self._session: zenoh.Session | None = None
+        self._sub: Any = None
+
+    # -- lifecycle -------------------------------------------------------------------------
+
+    def __enter__(self) -> Flight:
+        self._session = zenoh.open(router_config(self.ports["router"]))
+        self._sub = self._session.declare_subscriber(
+            vehicle_pattern(self.cfg.fleet, self.cfg.vehicle),
+            self._on_sample,
+        )
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        codes = self.launcher.stop_all()
+        self.exit_codes = codes
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
+        if self._session is not None:
+            self._session.close()  # type: ignore[no-untyped-call]
+            self._session = None
+        with self._lock:
+            if not self._record_fh.closed:
+                self._record_fh.close()
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            if not self._record_fh.closed:
+                self._writer.write(self.clock(), str(sample.key_expr), sample.payload.to_bytes())
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise RuntimeError("flight not started")
+        return self._session
+
+    # -- steps -----------------------------------------------------------------------------
+
+    def _check_processes(self) -> None:
+        dead = self.launcher.dead()
+        if dead:
+            p = dead[0]
+            raise RuntimeError(
+                f"service {p.name} exited with code {p.popen.returncode}:\n{p.log_tail()}"
+            )
+
+    def start(self) -> None:
+        """Start every service (onboard and simulators first) and wait until all are alive."""
+        for name in SERVICES:
+            self.launcher.start(name, self.configs[name])
+        wait_alive(self.session, self.cfg.fleet, self.cfg.vehicle, SERVICES,
+                   timeout_s=self.cfg.startup_timeout_s, check=self._check_processes)
+
+    def status(self, service: str, timeout_s: float = 2.0) -> ServiceStatus | None:
+        from dkb_common.messages import DecodeError, decode
+        from dkb_common.topology import key
+
+        k = key("status", self.cfg.fleet, self.cfg.vehicle, service=service)
+        for reply in self.session.get(k, timeout=timeout_s):
+            if reply.ok is not None:
+                try:
+                    return decode(reply.ok.payload.to_bytes(), ServiceStatus)
+                except DecodeError:
+                    return None
+        return None
+
+    def kill_base_station(self) -> int:
+        """SIGKILL the base-station services (a crashed base or a cut link); returns the time."""
+        t = self.clock()
+        for name in BASE_STATION:
+            self.launcher.kill(name)
+        return t
+
+    def fly(self, stop: threading.Event | None = None) -> FlightResult:
+        """Start, fly until the pilot is done or the duration ends, stop; the record is kept."""
+        stop = stop or threading.Event()
+        cfg = self.cfg
+        self.start()
+        t0 = self.clock()
+        limit_s = cfg.duration_s if cfg.duration_s is not None else (80.0 if cfg.scenario == "A"
+                                                                        else 120.0)
+        completed = False
+        notes: dict[str, str] = {}
+        interrupted = False
+        try:
+            while not stop.is_set():
+                elapsed = (self.clock() - t0) / 1e9
+                if elapsed >= limit_s:
+                    break
+                self._check_processes()
+                st = self.status("haptic_sim", timeout_s=1.0)
+                if st is not None:
+                    notes = dict(st.notes)
+                    completed = notes.get("pilot.completed") == "true"
+                    if completed and cfg.duration_s is None:
+                        break
+                stop.wait(0.5)
+        except KeyboardInterrupt:
+            interrupted = True
+        t1 = self.clock()
+        statuses = {s: st for s in SERVICES if (st := self.status(s, timeout_s=1.0)) is not None}
+        self.close()
+        return FlightResult(
+            config=cfg,
+            t0_ns=t0,
+            t1_ns=t1,
+            record_path=self.record_path,
+            entries=self._writer.count,
+            completed=completed,
+            pilot_notes=notes,
+            statuses=statuses,
+            interrupted=interrupted,
+            exit_codes=getattr(self, "exit_codes", {}),
+        )
