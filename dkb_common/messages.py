@@ -649,6 +649,10 @@ class SimTruth(Record):
     # +inf: no obstacle in the world
     clearance_m: float = field(metadata=_spec(Float(0.0, math.inf, allow_inf=True)))
     collision: bool = field(metadata=_spec(Bool()))
+    # the velocity the emulated autopilot commands now (zero when holding)
+    cmd_vel_world_m_s: F64 = field(
+        default_factory=lambda: np.zeros(3), metadata=_spec(vec3(-100.0, 100.0))
+    )
 
 
 Message = (

@@ -143,6 +143,7 @@ SAMPLES: dict[str, Callable[[], m.Record]] = {
         yaw_rad=0.3,
         clearance_m=math.inf,
         collision=False,
+        cmd_vel_world_m_s=np.array([0.0, 0.3, -0.1]),
     ),
 }
 
@@ -180,6 +181,22 @@ def test_round_trip(name: str) -> None:
         value = getattr(back, f.name)
         if isinstance(value, np.ndarray):
             assert not value.flags.writeable
+
+
+def test_sim_truth_commanded_velocity_round_trip() -> None:
+    """SimTruth.cmd_vel_world_m_s travels as float64 (3,), defaults to zero, and is required."""
+    msg = SAMPLES["SimTruth"]()
+    assert isinstance(msg, m.SimTruth)
+    back = decode(encode(msg), m.SimTruth)
+    assert back.cmd_vel_world_m_s.tolist() == [0.0, 0.3, -0.1]
+    held = dataclasses.replace(msg, cmd_vel_world_m_s=np.zeros(3))
+    assert decode(encode(held), m.SimTruth) == held
+    kwargs = {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)}
+    del kwargs["cmd_vel_world_m_s"]
+    assert m.SimTruth(**kwargs).cmd_vel_world_m_s.tolist() == [0.0, 0.0, 0.0]
+    wire = _wire(msg)
+    del wire["msg"]["cmd_vel_world_m_s"]
+    assert "SimTruth.cmd_vel_world_m_s: missing field" in _decode_error(_pack(wire), m.SimTruth)
 
 
 def test_arrays_travel_as_little_endian_bytes() -> None:
@@ -241,6 +258,7 @@ def test_messages_are_frozen() -> None:
         ("Boundary", "compensation_s", -0.1, "Boundary.compensation_s: -0.1 out of range"),
         ("ServiceStatus", "notes", {"a": 1}, "ServiceStatus.notes['a']: expected str"),
         ("SimTruth", "clearance_m", -math.inf, "SimTruth.clearance_m: non-finite"),
+        ("SimTruth", "cmd_vel_world_m_s", [0.0, math.nan, 0.0], "cmd_vel_world_m_s: non-fin"),
     ],
 )
 def test_constructor_rejects(name: str, field: str, value: Any, text: str) -> None:
