@@ -246,6 +246,18 @@ def load_config(
     defaults: Sequence[str] = (),
 ) -> C:
     """Load TOML `path` (or nothing) into `cls`; `defaults` fill absent keys, `overrides` win."""
+    data, where = _read_toml(path)
+    return _load(cls, data, where, overrides, defaults)
+
+
+def load_common(path: str, overrides: Sequence[str] = (), *, name: str) -> ServiceConfig:
+    """The [identity] and [session] of any service's config file (its other tables ignored)."""
+    data, where = _read_toml(path)
+    common: dict[str, Any] = {k: data[k] for k in ("identity", "session") if k in data}
+    return _load(ServiceConfig, common, where, overrides, [f"identity.name={name}"])
+
+
+def _read_toml(path: str | None) -> tuple[dict[str, Any], str]:
     data: dict[str, Any] = {}
     where = str(path) if path is not None else "<no file>"
     if path is not None:
@@ -256,6 +268,16 @@ def load_config(
             raise ConfigError(f"{where}: cannot read ({e.strerror or e})") from None
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{where}: invalid TOML ({e})") from None
+    return data, where
+
+
+def _load(
+    cls: type[C],
+    data: dict[str, Any],
+    where: str,
+    overrides: Sequence[str],
+    defaults: Sequence[str],
+) -> C:
     for text in defaults:
         keys, value = parse_override(text)
         node: Any = data

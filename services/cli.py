@@ -13,6 +13,7 @@ from collections.abc import Sequence
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "paper": ("services.paper_cli", "the paper's simulation (section II-E, Fig. 6 and 7)"),
     "run": ("services.run_cli", "run one dkb service from a TOML config"),
+    "status": ("services.status_cli", "list a vehicle's live services and their health"),
     "sim": ("services.sim_cli", "a full simulated teleoperation flight (every service a process)"),
 }
 

@@ -1,0 +1,93 @@
+"""`dkb status`: which services of a vehicle are alive, and their health, over Zenoh."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from typing import Any
+
+import zenoh
+
+from dkb_common.config import ConfigError, load_common
+from dkb_common.messages import DecodeError, ServiceStatus, decode
+from dkb_common.topology import key, key_pattern, parse_key
+from services.runtime import zenoh_config
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", required=True, metavar="FILE",
+                        help="any dkb service config: its [identity] and [session] are used")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="KEY=VALUE", help="override a config key; repeatable")
+    parser.add_argument("--timeout", type=float, default=2.0, metavar="S",
+                        help="how long to wait for answers (default 2 s)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def _status_dict(st: ServiceStatus) -> dict[str, Any]:
+    return {
+        "uptime_s": round(st.uptime_s, 1),
+        "loop_hz": round(st.loop_hz, 1),
+        "overruns": st.overruns,
+        "inputs": {
+            c.key: {"received": c.received, "invalid": c.invalid, "stale": c.dropped_stale,
+                    "age_ms": None if c.last_age_ms is None else round(c.last_age_ms, 1)}
+            for c in st.inputs
+        },
+        "notes": dict(st.notes),
+    }
+
+
+def collect(session: zenoh.Session, fleet: str, vehicle: str, timeout_s: float) -> dict[str, Any]:
+    """Live services (liveliness tokens) and each one's status reply."""
+    alive: list[str] = []
+    deadline = time.monotonic() + timeout_s
+    # a new session needs a moment to connect: ask again until someone answers
+    while not alive and time.monotonic() < deadline:
+        for reply in session.liveliness().get(
+            key_pattern("svc", fleet, vehicle, service="*"), timeout=0.5
+        ):
+            if reply.ok is not None:
+                alive.append(parse_key(str(reply.ok.key_expr)).parts.get("service", "?"))
+        if not alive:
+            time.sleep(0.1)
+    out: dict[str, Any] = {}
+    for name in sorted(set(alive)):
+        entry: dict[str, Any] = {"alive": True}
+        for reply in session.get(key("status", fleet, vehicle, service=name), timeout=timeout_s):
+            if reply.ok is None:
+                continue
+            try:
+                entry.update(_status_dict(decode(reply.ok.payload.to_bytes(), ServiceStatus)))
+            except DecodeError as exc:
+                entry["error"] = str(exc)
+        out[name] = entry
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        cfg = load_common(args.config, args.overrides, name="status")
+    except ConfigError as exc:
+        print(f"dkb status: {exc}", file=sys.stderr)
+        return 2
+    ident = cfg.identity
+    with zenoh.open(zenoh_config(cfg.session)) as session:
+        services = collect(session, ident.fleet, ident.vehicle, args.timeout)
+    if args.json:
+        print(json.dumps({"fleet": ident.fleet, "vehicle": ident.vehicle, "services": services}))
+        return 0 if services else 1
+    if not services:
+        print(f"no dkb service of {ident.fleet}/{ident.vehicle} answered within {args.timeout} s")
+        return 1
+    for name, st in services.items():
+        print(f"{name}: up {st.get('uptime_s', '?')} s, loop {st.get('loop_hz', '?')} Hz, "
+              f"overruns {st.get('overruns', '?')}")
+        for k, c in st.get("inputs", {}).items():
+            print(f"    in  {k}: {c['received']} received, {c['invalid']} invalid, "
+                  f"{c['stale']} stale, age {c['age_ms']} ms")
+        for k, v in st.get("notes", {}).items():
+            print(f"    {k} = {v}")
+    return 0
