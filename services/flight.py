@@ -23,8 +23,9 @@ import zenoh
 
 from dkb_common.flight_record import RecordWriter
 from dkb_common.messages import ServiceStatus
+from dkb_common.pilot import WallAttemptsConfig
 from dkb_common.topology import vehicle_pattern
-from dkb_common.world import World, load_world
+from dkb_common.world import load_world
 from services.launch import Launcher, free_port, router_config, wait_alive
 
 log = logging.getLogger("dkb.flight")
@@ -63,6 +64,7 @@ class FlightConfig:
     a_max_m_s2: float = 2.0
     range_noise_m: float = 0.0
     head_on_only: bool = False  # scenario A: every attempt straight at the wall
+    pilot_params: Mapping[str, Any] = field(default_factory=dict)  # the pilot model's own keys
     world: str | None = None  # a world file instead of the scenario's
     startup_timeout_s: float = 40.0
 
@@ -108,26 +110,27 @@ def _session(router_port: int, listen_port: int) -> dict[str, Any]:
     }
 
 
-def _pilot_table(cfg: FlightConfig, world: World) -> dict[str, Any]:
+def _pilot_table(cfg: FlightConfig) -> dict[str, Any]:
+    table: dict[str, Any] = {"k1_m_s_per_n": cfg.k1, **cfg.pilot_params}
     if cfg.scenario == "A":
-        table: dict[str, Any] = {"k1_m_s_per_n": cfg.k1}
         if cfg.head_on_only:
-            table["angles_deg"] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+            n = len(table.get("angles_deg", WallAttemptsConfig().angles_deg))
+            table["angles_deg"] = [0.0] * n
         return {"pilot": "wall_attempts", "pilot_params": table}
-    return {"pilot": "waypoint_course", "pilot_params": {"k1_m_s_per_n": cfg.k1}}
+    return {"pilot": "waypoint_course", "pilot_params": table}
 
 
 def service_configs(cfg: FlightConfig, ports: Mapping[str, int]) -> dict[str, dict[str, Any]]:
     """The config of every service of the flight (what `dkb run` reads from TOML)."""
     world_ref = cfg.world_name()
-    world = load_world(world_ref)
+    load_world(world_ref)  # fail here, before any process starts, if the world is bad
     ident = {"fleet": cfg.fleet, "vehicle": cfg.vehicle}
     r = ports["router"]
 
     def base(name: str) -> dict[str, Any]:
         return {"identity": dict(ident), "session": _session(r, ports[f"zenoh_{name}"])}
 
-    pilot = _pilot_table(cfg, world)
+    pilot = _pilot_table(cfg)
     return {
         "vehicle_sim": {
             **base("vehicle_sim"),
@@ -209,6 +212,7 @@ class Flight:
         self._lock = threading.Lock()
         self._session: zenoh.Session | None = None
         self._sub: Any = None
+        self.exit_codes: dict[str, int | None] = {}
 
     # -- lifecycle -------------------------------------------------------------------------
 
@@ -286,19 +290,23 @@ class Flight:
 
     def fly(self, stop: threading.Event | None = None) -> FlightResult:
         """Start, fly until the pilot is done or the duration ends, stop; the record is kept."""
+        self.start()
+        return self.fly_started(stop)
+
+    def fly_started(self, stop: threading.Event | None = None) -> FlightResult:
+        """Fly the started services until the pilot is done or the duration ends, then stop."""
         stop = stop or threading.Event()
         cfg = self.cfg
-        self.start()
         t0 = self.clock()
-        limit_s = cfg.duration_s if cfg.duration_s is not None else (80.0 if cfg.scenario == "A"
-                                                                        else 120.0)
+        limit_s = cfg.duration_s if cfg.duration_s is not None else (
+            90.0 if cfg.scenario == "A" else 120.0
+        )
         completed = False
         notes: dict[str, str] = {}
         interrupted = False
         try:
             while not stop.is_set():
-                elapsed = (self.clock() - t0) / 1e9
-                if elapsed >= limit_s:
+                if (self.clock() - t0) / 1e9 >= limit_s:
                     break
                 self._check_processes()
                 st = self.status("haptic_sim", timeout_s=1.0)
@@ -323,5 +331,5 @@ class Flight:
             pilot_notes=notes,
             statuses=statuses,
             interrupted=interrupted,
-            exit_codes=getattr(self, "exit_codes", {}),
+            exit_codes=self.exit_codes,
         )
