@@ -1,0 +1,161 @@
+"""Range fields: constructors, mounting, field of view, fusion, nearest returns, coverage."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from dkb_common import RangeField
+from dkb_common.field import sliding_min
+
+INC = math.radians(1.0)
+
+
+def yaw(deg: float) -> np.ndarray:
+    a = math.radians(deg)
+    return np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0],
+                     [0.0, 0.0, 1.0]])
+
+
+@pytest.mark.parametrize(
+    ("reading", "valid", "lam"),
+    [(2.0, True, 2.0), (math.inf, True, math.inf), (math.nan, False, math.nan),
+     (0.0, False, math.nan), (-1.0, False, math.nan), (-math.inf, False, math.nan)],
+)
+def test_reading_semantics(reading: float, valid: bool, lam: float) -> None:
+    """inf = no return (valid, free); nan, zero, negative, -inf = invalid (unobserved)."""
+    f = RangeField(np.array([[1.0, 0.0, 0.0]]), np.array([reading]))
+    seg = f.segments[0]
+    assert bool(seg.valid[0]) is valid
+    assert (math.isnan(f.lambdas[0]) and math.isnan(lam)) or f.lambdas[0] == lam
+    assert f.observes((1.0, 0.0, 0.0)) is valid
+
+
+def test_mounting_rotation_backwards() -> None:
+    """A scan from a sensor turned 180 degrees sees behind the vehicle."""
+    f = RangeField.from_planar_scan([1.5], angle_min=0.0, angle_increment=0.0, rotation=yaw(180.0),
+                                    coverage_rad=math.radians(15.0))
+    assert np.allclose(f.directions[0], [-1.0, 0.0, 0.0])
+    assert f.lambda_along(np.array([-1.0, 0.0, 0.0])) == pytest.approx(1.5)
+    assert math.isnan(f.lambda_along(np.array([1.0, 0.0, 0.0])))
+
+
+def test_mounting_offset_re_expresses_ranges_from_the_body_origin() -> None:
+    """A sensor 0.2 m ahead of the centre: a return 1.0 m ahead of it is 1.2 m from the centre."""
+    angles = np.radians([-10.0, 0.0, 10.0])
+    r = np.array([1.0 / math.cos(angles[0]), 1.0, 1.0 / math.cos(angles[2])])
+    f = RangeField.from_planar_scan(r, angle_min=-math.radians(10.0),
+                                    angle_increment=math.radians(10.0), offset=[0.2, 0.0, 0.0])
+    assert f.lambdas[1] == pytest.approx(1.2)
+    pts = f.directions * f.lambdas[:, None]
+    assert np.allclose(pts[:, 0], 1.2)  # all three returns on the wall x = 1.2
+    assert np.allclose(pts[:, 1], [-math.tan(angles[2]), 0.0, math.tan(angles[2])])
+
+
+def test_field_of_view_crops_the_scan() -> None:
+    """fov keeps the rays inside [min, max] only."""
+    f = RangeField.from_planar_scan(np.full(361, 2.0), angle_min=-math.pi, angle_increment=INC,
+                                    fov=(-math.radians(90.0), math.radians(90.0)))
+    assert len(f) == 181
+    assert f.observes((1.0, 0.0, 0.0))
+    assert not f.observes((-1.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="field of view"):
+        RangeField.from_planar_scan([1.0, 1.0], angle_min=0.0, angle_increment=INC, fov=(2.0, 3.0))
+
+
+def test_negative_increment_is_normalised() -> None:
+    """A scan given clockwise is the same field as counter-clockwise."""
+    r = np.linspace(1.0, 2.0, 11)
+    a = RangeField.from_planar_scan(r, angle_min=0.5, angle_increment=-0.1)
+    b = RangeField.from_planar_scan(r[::-1], angle_min=-0.5, angle_increment=0.1)
+    assert np.allclose(a.directions, b.directions)
+    assert np.allclose(a.lambdas, b.lambdas)
+
+
+def test_fusion_takes_the_nearest_where_sensors_overlap() -> None:
+    """lambda along a bearing seen by two sensors is the smaller range."""
+    a = RangeField(np.array([[1.0, 0.0, 0.0]]), np.array([2.0]))
+    b = RangeField(np.array([[1.0, 0.0, 0.0]]), np.array([1.5]))
+    f = RangeField.fuse([a, b])
+    assert len(f) == 2
+    assert f.lambda_along(np.array([1.0, 0.0, 0.0])) == pytest.approx(1.5)
+
+
+def test_grid_field_observes_and_finds_nearest() -> None:
+    """A 3-D grid: the floor below gives one constraint straight down."""
+    el = np.radians(np.arange(-60.0, 61.0, 2.0))
+    az = np.radians(np.arange(0.0, 360.0, 2.0))
+    floor = np.where(np.sin(el) < -1e-9, -1.0 / np.minimum(np.sin(el), -1e-9), np.inf)
+    r = np.repeat(floor[:, None], az.size, axis=1)
+    f = RangeField.from_grid(r, azimuth_min=0.0, azimuth_increment=math.radians(2.0),
+                             elevation_min=math.radians(-60.0),
+                             elevation_increment=math.radians(2.0))
+    c = f.constraints(v_max=0.5, d_sf=0.6, d_th=1.0, window_rad=math.radians(10.0))
+    # the nearest returns are the lowest row (-60 deg), one per window along the ring
+    assert np.all(c.normals[:, 2] < -0.8)
+    assert f.observes((1.0, 0.0, 0.0))
+    assert not f.observes((0.0, 0.0, 1.0))
+
+
+def test_transformed_moves_returns() -> None:
+    """Compensating a forward motion of 0.3 m brings a wall 1 m ahead to 0.7 m."""
+    f = RangeField.from_planar_scan(np.array([1.0]), angle_min=0.0, angle_increment=0.0)
+    g = f.transformed(np.eye(3), [-0.3, 0.0, 0.0])
+    assert g.lambdas[0] == pytest.approx(0.7)
+    h = f.transformed(yaw(-90.0), [0.0, 0.0, 0.0])  # the vehicle turned left by 90 deg
+    assert np.allclose(h.directions[0], [0.0, -1.0, 0.0])
+
+
+@pytest.mark.parametrize("wrap", [False, True])
+@pytest.mark.parametrize("w", [1, 4, 30])
+def test_sliding_min_matches_naive(wrap: bool, w: int) -> None:
+    """The doubling sliding minimum equals the obvious one."""
+    rng = np.random.default_rng(w)
+    a = rng.random((3, 50))
+    got = sliding_min(a, w, wrap=wrap)
+    for i in range(50):
+        idx = np.arange(i - w, i + w + 1)
+        idx = idx % 50 if wrap else idx[(idx >= 0) & (idx < 50)]
+        assert np.allclose(got[:, i], a[:, idx].min(axis=1))
+
+
+def test_quantised_wall_gives_one_constraint_at_the_middle() -> None:
+    """A flat wall in millimetres is a plateau of equal ranges: its middle ray binds."""
+    angles = math.radians(-135.0) + math.radians(0.25) * np.arange(1081)
+    r = np.where(np.cos(angles) > 1e-6, 1.0 / np.maximum(np.cos(angles), 1e-9), np.inf)
+    r = np.round(r, 3)
+    r[r > 4.0] = np.inf
+    f = RangeField.from_planar_scan(r, angle_min=float(angles[0]),
+                                    angle_increment=math.radians(0.25))
+    c = f.constraints(v_max=0.5, d_sf=0.8, d_th=1.5, window_rad=math.radians(10.0))
+    assert len(c.rows) == 1
+    assert abs(c.normals[0][1]) < math.sin(math.radians(0.3))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"ranges": [], "angle_min": 0.0, "angle_increment": 0.1}, "empty"),
+        ({"ranges": [1.0], "angle_min": math.nan, "angle_increment": 0.1}, "angle_min"),
+        ({"ranges": [1.0], "angle_min": 0.0, "angle_increment": 0.1, "coverage_rad": 0.0},
+         "coverage_rad"),
+        ({"ranges": [1.0], "angle_min": 0.0, "angle_increment": 0.1, "rotation": np.ones((3, 3))},
+         "rotation"),
+        ({"ranges": [1.0], "angle_min": 0.0, "angle_increment": 0.1, "offset": [0.0, 1.0]},
+         "offset"),
+    ],
+)
+def test_bad_constructor_arguments(kwargs: dict[str, object], match: str) -> None:
+    """Bad scan parameters raise ValueError naming what was wrong."""
+    with pytest.raises(ValueError, match=match):
+        RangeField.from_planar_scan(**kwargs)  # type: ignore[arg-type]
+
+
+def test_bad_loose_rays() -> None:
+    """Loose rays must be finite unit vectors with one range each."""
+    with pytest.raises(ValueError, match="unit"):
+        RangeField(np.array([[2.0, 0.0, 0.0]]), np.array([1.0]))
+    with pytest.raises(ValueError, match="ranges"):
+        RangeField(np.array([[1.0, 0.0, 0.0]]), np.array([1.0, 2.0]))
