@@ -1,0 +1,267 @@
+"""`laser_sim`: a simulated SCIP 2.0 laser (DKB_SIM_LASER) that ray casts a world.
+
+It serves the SCIP protocol on TCP (or a pseudo-terminal), so `sensor_publisher` reads it
+through the same driver as a real Hokuyo. Each scan is cast from the latest true pose on
+`sim/truth` (the world's start pose until one arrives), moved along the true velocity to
+the time of each step, with the laser's mounting, optional gaussian range noise and dropouts.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from dkb_common.config import ServiceConfig, register_service
+from dkb_common.messages import SimTruth
+from dkb_common.scip import (
+    CODE_MEASUREMENT_ERROR,
+    DKB_SIM_LASER,
+    ScipDevice,
+    SensorParams,
+    m_to_mm_codes,
+)
+from dkb_common.world import World, WorldError, load_world
+from services.onboard.sensor_publisher import rotation_from_rpy_deg
+from services.runtime import Service
+from services.sim.scip_server import ScipPtyServer, ScipServer
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+
+
+# --------------------------------------------------------------------------- pure scene
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Pose:
+    """Vehicle pose in the world (NWU, level); stamp None = static (no extrapolation)."""
+
+    position_world_m: F64
+    velocity_world_m_s: F64
+    yaw_rad: float
+    stamp_ns: int | None
+
+
+def start_pose(world: World) -> Pose:
+    """The world's start pose, at rest."""
+    return Pose(
+        position_world_m=np.array(world.start_position_m, dtype=np.float64),
+        velocity_world_m_s=np.zeros(3),
+        yaw_rad=float(world.start_yaw_rad),
+        stamp_ns=None,
+    )
+
+
+def pose_of_truth(msg: SimTruth) -> Pose:
+    return Pose(
+        position_world_m=np.asarray(msg.position_world_m, dtype=np.float64),
+        velocity_world_m_s=np.asarray(msg.velocity_world_m_s, dtype=np.float64),
+        yaw_rad=float(msg.yaw_rad),
+        stamp_ns=msg.stamp_ns,
+    )
+
+
+def _rz(yaw_rad: float) -> F64:
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+class LaserScene:
+    """Ray casts one laser's scans in a world; pure (time and pose are arguments)."""
+
+    def __init__(
+        self,
+        world: World,
+        params: SensorParams,
+        *,
+        mount_offset_m: npt.ArrayLike,
+        mount_rotation: npt.ArrayLike,
+        range_noise_m: float = 0.0,
+        dropout_prob: float = 0.0,
+        rng: np.random.Generator | None = None,
+        max_extrapolation_s: float = 0.1,
+    ) -> None:
+        self.world = world
+        self.params = params
+        self.offset_body = np.asarray(mount_offset_m, dtype=np.float64).reshape(3)
+        rot = np.asarray(mount_rotation, dtype=np.float64).reshape(3, 3)
+        steps = np.arange(params.n_steps, dtype=np.float64)
+        angles = (steps - params.afrt) * params.angle_increment_rad
+        dirs_sensor = np.stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)], axis=1)
+        self.dirs_body = dirs_sensor @ rot.T  # sensor -> body
+        # time of each step after step 0: the mirror turns at SCAN rpm
+        self.step_dt_ns = steps * (params.scan_period_ns() / params.ares)
+        self.range_noise_m = range_noise_m
+        self.dropout_prob = dropout_prob
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.max_extrapolation_s = max_extrapolation_s
+        self.max_range_m = params.dmax_mm / 1000.0
+
+    def ranges_m(self, t_ns: int, pose: Pose) -> F64:
+        """Ranges of the scan whose step 0 is at `t_ns` (inf: nothing within DMAX, nan: dropout)."""
+        rz = _rz(pose.yaw_rad)
+        dirs = self.dirs_body @ rz.T
+        origin = pose.position_world_m + rz @ self.offset_body
+        v = pose.velocity_world_m_s
+        if pose.stamp_ns is None or not np.any(v):
+            origins: F64 = origin
+        else:  # where the sensor was when each step was measured (yaw held)
+            lim = self.max_extrapolation_s
+            dt = np.clip((t_ns - pose.stamp_ns + self.step_dt_ns) / 1e9, -lim, lim)
+            origins = origin[None, :] + dt[:, None] * v[None, :]
+        r = self.world.raycast(origins, dirs, max_range_m=self.max_range_m)
+        if self.range_noise_m > 0.0:
+            finite = np.isfinite(r)
+            r[finite] += self.rng.normal(0.0, self.range_noise_m, int(finite.sum()))
+        if self.dropout_prob > 0.0:
+            r[self.rng.random(r.size) < self.dropout_prob] = np.nan
+        return r
+
+    def codes(self, t_ns: int, pose: Pose) -> I64:
+        """What the sensor sends for steps 0..AMAX: mm, or error codes (1 none, 2 near, 3 error)."""
+        p = self.params
+        return m_to_mm_codes(self.ranges_m(t_ns, pose), dmin_mm=p.dmin_mm, dmax_mm=p.dmax_mm)
+
+
+# --------------------------------------------------------------------------- config
+
+
+@dataclass(frozen=True, kw_only=True)
+class LaserSimConfig(ServiceConfig):
+    """The `laser_sim` service."""
+
+    port: int | None = None  # TCP port to serve (required unless pty); 0 = OS-assigned
+    host: str = "127.0.0.1"
+    pty: bool = False  # serve a pseudo-terminal instead of TCP (its path is logged)
+    world: str = "A"  # shipped world name (A, B, wall) or a world file path
+    mount_offset_m: tuple[float, float, float] = (0.05, 0.0, 0.1)  # body FLU
+    mount_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)  # sensor -> body, Z-Y-X
+    range_noise_m: float = 0.0  # gaussian sigma on every return
+    dropout_prob: float = 0.0  # per-beam probability of an error code
+    seed: int = 0
+    clock_offset_ms: int = 0  # sensor timer at boot
+    clock_skew_ppm: float = 0.0  # sensor timer rate error
+    max_extrapolation_s: float = 0.1  # the truth pose is moved along its velocity at most this far
+    status_hz: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.pty:
+            if self.port is not None:
+                raise ValueError("port: not used with pty = true; remove one of them")
+        elif self.port is None:
+            raise ValueError("port: required (the TCP port to serve) unless pty = true")
+        elif not 0 <= self.port <= 65535:
+            raise ValueError(f"port: {self.port} not in [0, 65535]")
+        if not self.host.strip():
+            raise ValueError("host: must not be empty")
+        try:
+            load_world(self.world)
+        except WorldError as e:
+            raise ValueError(f"world: {e}") from None
+        for name, limit in (("mount_offset_m", 100.0), ("mount_rpy_deg", 360.0)):
+            vec = getattr(self, name)
+            if not all(math.isfinite(x) and abs(x) <= limit for x in vec):
+                raise ValueError(f"{name}: {list(vec)} must be finite with |values| <= {limit}")
+        if not (math.isfinite(self.range_noise_m) and 0.0 <= self.range_noise_m <= 1.0):
+            raise ValueError(f"range_noise_m: {self.range_noise_m} not in [0, 1]")
+        if not (math.isfinite(self.dropout_prob) and 0.0 <= self.dropout_prob <= 1.0):
+            raise ValueError(f"dropout_prob: {self.dropout_prob} not in [0, 1]")
+        if not 0 <= self.seed < 2**63:
+            raise ValueError(f"seed: {self.seed} must be a non-negative int")
+        if not 0 <= self.clock_offset_ms < 1 << 24:
+            raise ValueError(f"clock_offset_ms: {self.clock_offset_ms} not in [0, 2^24)")
+        if not (math.isfinite(self.clock_skew_ppm) and abs(self.clock_skew_ppm) <= 10_000.0):
+            raise ValueError(f"clock_skew_ppm: {self.clock_skew_ppm} not in [-10000, 10000]")
+        if not (math.isfinite(self.max_extrapolation_s) and
+                0.0 <= self.max_extrapolation_s <= 10.0):
+            raise ValueError(f"max_extrapolation_s: {self.max_extrapolation_s} not in [0, 10]")
+        if not (math.isfinite(self.status_hz) and 0.1 <= self.status_hz <= 100.0):
+            raise ValueError(f"status_hz: {self.status_hz} not in [0.1, 100]")
+
+
+# --------------------------------------------------------------------------- service
+
+
+def run_laser_sim(cfg: LaserSimConfig) -> int:
+    world = load_world(cfg.world)
+    params = DKB_SIM_LASER
+    scene = LaserScene(
+        world, params,
+        mount_offset_m=cfg.mount_offset_m,
+        mount_rotation=rotation_from_rpy_deg(cfg.mount_rpy_deg),
+        range_noise_m=cfg.range_noise_m,
+        dropout_prob=cfg.dropout_prob,
+        rng=np.random.default_rng(cfg.seed),
+        max_extrapolation_s=cfg.max_extrapolation_s,
+    )
+    rest = start_pose(world)
+    with Service(cfg.identity, cfg.session) as svc:
+        truth = svc.subscribe_latest("sim/truth", SimTruth)
+        counts = {"scans": 0, "source_errors": 0, "from_truth": 0}
+
+        def scan_source(t_ns: int) -> I64:
+            msg = truth.latest()
+            try:
+                codes = scene.codes(t_ns, rest if msg is None else pose_of_truth(msg))
+            except Exception as e:  # never let a bad pose stop the server thread
+                counts["source_errors"] += 1
+                svc.warn.warning("scan_source", f"ray casting failed: {e}", svc.clock.now_ns())
+                return np.full(params.n_steps, CODE_MEASUREMENT_ERROR, dtype=np.int64)
+            counts["scans"] += 1
+            counts["from_truth"] += msg is not None
+            return codes
+
+        def device() -> ScipDevice:
+            return ScipDevice(
+                params=params, scan_source=scan_source, boot_ns=svc.clock.now_ns(),
+                clock_offset_ms=cfg.clock_offset_ms, clock_skew_ppm=cfg.clock_skew_ppm,
+            )
+
+        server: ScipServer | ScipPtyServer
+        try:
+            if cfg.pty:
+                server = ScipPtyServer(device, clock=svc.clock.now_ns).start()
+                endpoint = server.path
+            else:
+                assert cfg.port is not None
+                server = ScipServer(device, host=cfg.host, port=cfg.port,
+                                    clock=svc.clock.now_ns).start()
+                endpoint = f"tcp://{cfg.host}:{server.port}"
+        except OSError as e:
+            svc.log.error("cannot serve the laser: %s", e)
+            return 1
+        svc.log.info("serving %s (SCIP 2.0) on %s, world %s", params.model, endpoint, world.name)
+        assert server.device is not None
+        dev = server.device
+        svc.notes.update({
+            "endpoint": endpoint,
+            "model": params.model,
+            "world": world.name,
+            "scan_boot_ns": str(dev.boot_ns),  # scan k starts at boot + k * 60e9 // scan_rpm
+            "scan_rpm": str(params.scan_rpm),
+        })
+
+        def refresh(_now_ns: int) -> None:
+            notes: dict[str, Any] = {
+                "scans": counts["scans"],
+                "scans_from_truth": counts["from_truth"],
+                "source_errors": counts["source_errors"],
+                "pose": "start" if truth.latest() is None else "truth",
+                "clients_served": server.clients_served,
+                "streaming": int(dev.streaming),
+            }
+            svc.notes.update({k: str(v) for k, v in notes.items()})
+
+        refresh(0)
+        svc.every(cfg.status_hz, refresh, name="status")
+        try:
+            return svc.run()
+        finally:
+            server.stop()
+
+
+register_service("laser_sim", LaserSimConfig, run_laser_sim)
