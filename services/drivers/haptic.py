@@ -1,0 +1,372 @@
+"""The haptic device interface, and its UDP implementation (haptic_sim, or a hardware bridge).
+
+`HapticDevice` is the one lifecycle interface the joystick service drives: `connect()`,
+`disconnect()`, a context manager, `read()` -> the newest `HapticSample` (or None before the
+first), `command(servo_ref_m)` -> the reference actually applied. A driver for a real device
+(USB HID, a vendor SDK such as a Falcon's or an Omega's) implements the same protocol and is
+registered under its own `device.kind` in the joystick service; nothing else changes.
+
+UDP protocol, fixed little-endian structs (like a USB HID report), one per datagram:
+
+    device -> host  <4sIq3d3d>  b"DKBH", seq (u32), t_ns (device clock), position_m, force_n
+    host -> device  <4sIq3d>    b"DKBC", seq (u32), t_ns (host clock), xi_ref_m
+
+The device answers the last address it heard from; it holds the last reference while the
+host is quiet and servos to 0 after 100 ms of silence. Bad or short datagrams are counted
+and dropped on both sides (`HapticDecodeError` says what was wrong).
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import struct
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+
+SAMPLE_MAGIC = b"DKBH"
+COMMAND_MAGIC = b"DKBC"
+SAMPLE_STRUCT = struct.Struct("<4sIq3d3d")  # 64 bytes
+COMMAND_STRUCT = struct.Struct("<4sIq3d")  # 40 bytes
+MAX_POSITION_M = 10.0
+MAX_FORCE_N = 1e4
+MAX_DATAGRAM = 2048  # read buffer: longer datagrams are bad anyway
+MAX_DRAIN = 256  # datagrams handled per read(), so a flood cannot stall the caller
+SEQ_MOD = 1 << 32
+
+
+class HapticDecodeError(ValueError):
+    """A datagram that is not a valid sample or command; the text says what is wrong."""
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class HapticSample:
+    """One device report: end-effector position and measured pilot force (device axes = FLU)."""
+
+    seq: int
+    stamp_ns: int  # the device's clock
+    position_m: FloatArray  # (3,)
+    force_n: FloatArray  # (3,)
+    received_ns: int  # the host's clock when it arrived
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class HapticCommand:
+    """One host command: the servo reference xi_ref (eq. 6)."""
+
+    seq: int
+    stamp_ns: int  # the host's clock
+    servo_ref_m: FloatArray  # (3,)
+
+
+class HapticDevice(Protocol):
+    """What the joystick service needs of a haptic device."""
+
+    def connect(self) -> None: ...
+
+    def disconnect(self) -> None: ...
+
+    def read(self) -> HapticSample | None:
+        """The newest sample received so far (None before the first)."""
+        ...
+
+    def command(self, servo_ref_m: FloatArray) -> FloatArray:
+        """Send the servo reference; returns the reference actually applied."""
+        ...
+
+    def __enter__(self) -> HapticDevice: ...
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None: ...
+
+
+# --------------------------------------------------------------------------- codec
+
+
+def _vec(values: Sequence[float], name: str, limit: float) -> FloatArray:
+    for v in values:
+        if not math.isfinite(v):
+            raise HapticDecodeError(f"{name}: non-finite value {v}")
+        if abs(v) > limit:
+            raise HapticDecodeError(f"{name}: {v} beyond +-{limit}")
+    return np.array(values, dtype=np.float64)
+
+
+def _check_out(value: npt.ArrayLike, name: str) -> tuple[float, float, float]:
+    a = np.asarray(value, dtype=np.float64)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: expected a finite 3-vector, got {value!r}")
+    x, y, z = a.tolist()
+    return x, y, z
+
+
+def _header(data: bytes, st: struct.Struct, magic: bytes, what: str) -> tuple[float, ...]:
+    if len(data) != st.size:
+        raise HapticDecodeError(f"{what}: length {len(data)}, expected {st.size}")
+    fields = st.unpack(data)
+    if fields[0] != magic:
+        raise HapticDecodeError(f"{what}: magic {fields[0]!r}, expected {magic!r}")
+    if fields[2] < 0:
+        raise HapticDecodeError(f"{what}: negative t_ns {fields[2]}")
+    return fields[1:]
+
+
+def encode_sample(
+    seq: int, stamp_ns: int, position_m: npt.ArrayLike, force_n: npt.ArrayLike
+) -> bytes:
+    """A device -> host datagram; ValueError on non-finite values."""
+    p = _check_out(position_m, "position_m")
+    f = _check_out(force_n, "force_n")
+    return SAMPLE_STRUCT.pack(SAMPLE_MAGIC, seq % SEQ_MOD, stamp_ns, *p, *f)
+
+
+def decode_sample(data: bytes, received_ns: int) -> HapticSample:
+    """A device -> host datagram as a HapticSample; HapticDecodeError if it is not one."""
+    seq, t_ns, *rest = _header(bytes(data), SAMPLE_STRUCT, SAMPLE_MAGIC, "sample")
+    return HapticSample(
+        seq=int(seq),
+        stamp_ns=int(t_ns),
+        position_m=_vec(rest[0:3], "sample.position_m", MAX_POSITION_M),
+        force_n=_vec(rest[3:6], "sample.force_n", MAX_FORCE_N),
+        received_ns=received_ns,
+    )
+
+
+def encode_command(seq: int, stamp_ns: int, servo_ref_m: npt.ArrayLike) -> bytes:
+    """A host -> device datagram; ValueError on non-finite values."""
+    r = _check_out(servo_ref_m, "servo_ref_m")
+    return COMMAND_STRUCT.pack(COMMAND_MAGIC, seq % SEQ_MOD, stamp_ns, *r)
+
+
+def decode_command(data: bytes) -> HapticCommand:
+    """A host -> device datagram as a HapticCommand; HapticDecodeError if it is not one."""
+    seq, t_ns, *rest = _header(bytes(data), COMMAND_STRUCT, COMMAND_MAGIC, "command")
+    return HapticCommand(
+        seq=int(seq),
+        stamp_ns=int(t_ns),
+        servo_ref_m=_vec(rest, "command.servo_ref_m", MAX_POSITION_M),
+    )
+
+
+def seq_newer(a: int, b: int) -> bool:
+    """True if u32 sequence number a comes after b (serial-number arithmetic, RFC 1982)."""
+    d = (a - b) % SEQ_MOD
+    return 0 < d < SEQ_MOD // 2
+
+
+# --------------------------------------------------------------------------- UDP host side
+
+
+class UdpHapticDevice:
+    """The host end of the UDP device protocol (implements HapticDevice).
+
+    The socket is connected to (host, port), so only the device's datagrams are received.
+    `read()` drains what has arrived and keeps the newest valid sample; older or reordered
+    samples are ignored; bad datagrams are counted in `bad_datagrams` (`last_error` says why).
+    """
+
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        *,
+        workspace_m: Sequence[float] = (0.06, 0.06, 0.06),
+        clock: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        if not 0 < port < 65536:
+            raise ValueError(f"port: {port} not in 1..65535")
+        ws = np.asarray(workspace_m, dtype=np.float64)
+        if ws.shape != (3,) or not np.all(np.isfinite(ws) & (ws > 0)):
+            raise ValueError(f"workspace_m: expected 3 finite numbers > 0, got {workspace_m!r}")
+        self.host, self.port = host, port
+        self.workspace_m = ws
+        self._clock = clock
+        self._sock: socket.socket | None = None
+        self._latest: HapticSample | None = None
+        self._seq = 0
+        self.samples = 0
+        self.bad_datagrams = 0
+        self.old_datagrams = 0
+        self.send_errors = 0
+        self.commands_sent = 0
+        self.last_error = ""
+
+    # lifecycle
+
+    def connect(self) -> None:
+        """Open the socket and send a zero reference, so the device learns our address."""
+        if self._sock is not None:
+            return
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setblocking(False)
+            sock.connect((self.host, self.port))
+        except OSError:
+            sock.close()
+            raise
+        self._sock = sock
+        self.command(np.zeros(3))
+
+    def disconnect(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+    def __enter__(self) -> UdpHapticDevice:
+        self.connect()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.disconnect()
+
+    # data
+
+    def offer_datagram(self, data: bytes, received_ns: int) -> HapticSample | None:
+        """Handle one datagram (what read() does with each); the sample if it is the newest."""
+        try:
+            s = decode_sample(data, received_ns)
+        except HapticDecodeError as e:
+            self.bad_datagrams += 1
+            self.last_error = str(e)
+            return None
+        if self._latest is not None and not seq_newer(s.seq, self._latest.seq):
+            self.old_datagrams += 1
+            return None
+        self._latest = s
+        self.samples += 1
+        return s
+
+    def read(self) -> HapticSample | None:
+        sock = self._sock
+        if sock is None:
+            raise RuntimeError("UdpHapticDevice.read: not connected")
+        for _ in range(MAX_DRAIN):
+            try:
+                data = sock.recv(MAX_DATAGRAM)
+            except BlockingIOError:
+                break
+            except OSError as e:  # ICMP port unreachable while the device is not up
+                self.send_errors += 1
+                self.last_error = f"recv: {e}"
+                break
+            self.offer_datagram(data, self._clock())
+        return self._latest
+
+    def command(self, servo_ref_m: FloatArray) -> FloatArray:
+        sock = self._sock
+        if sock is None:
+            raise RuntimeError("UdpHapticDevice.command: not connected")
+        x, y, z = _check_out(servo_ref_m, "servo_ref_m")
+        ws = self.workspace_m
+        applied = np.array(
+            [min(max(x, -ws[0]), ws[0]), min(max(y, -ws[1]), ws[1]), min(max(z, -ws[2]), ws[2])]
+        )
+        data = encode_command(self._seq, self._clock(), applied)
+        self._seq = (self._seq + 1) % SEQ_MOD
+        try:
+            sock.send(data)
+            self.commands_sent += 1
+        except OSError as e:  # refused (device not up) or buffer full: the next tick retries
+            self.send_errors += 1
+            self.last_error = f"send: {e}"
+        return applied
+
+
+# --------------------------------------------------------------------------- UDP device side
+
+
+class UdpDeviceEndpoint:
+    """The device end of the UDP protocol (haptic_sim): newest command in, samples out.
+
+    Samples go to the address the last valid command came from.
+    """
+
+    def __init__(self, host: str, port: int) -> None:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setblocking(False)
+            sock.bind((host, port))
+        except OSError:
+            sock.close()
+            raise
+        self._sock = sock
+        self.peer: tuple[str, int] | None = None
+        self._last: HapticCommand | None = None
+        self.commands = 0
+        self.bad_datagrams = 0
+        self.old_datagrams = 0
+        self.send_errors = 0
+        self.samples_sent = 0
+        self.last_error = ""
+
+    @property
+    def address(self) -> tuple[str, int]:
+        host, port = self._sock.getsockname()[:2]
+        return str(host), int(port)
+
+    def offer_datagram(self, data: bytes, addr: tuple[str, int]) -> HapticCommand | None:
+        """Handle one datagram; the command if it is valid and newer than the last one."""
+        try:
+            cmd = decode_command(data)
+        except HapticDecodeError as e:
+            self.bad_datagrams += 1
+            self.last_error = str(e)
+            return None
+        if addr != self.peer:  # a (re)started host: its sequence starts afresh
+            self.peer, self._last = addr, None
+        if self._last is not None and not seq_newer(cmd.seq, self._last.seq):
+            self.old_datagrams += 1
+            return None
+        self._last = cmd
+        self.commands += 1
+        return cmd
+
+    def poll(self) -> HapticCommand | None:
+        """Drain the socket; the newest valid command received now (None if none arrived)."""
+        newest: HapticCommand | None = None
+        for _ in range(MAX_DRAIN):
+            try:
+                data, addr = self._sock.recvfrom(MAX_DATAGRAM)
+            except BlockingIOError:
+                break
+            except OSError as e:
+                self.send_errors += 1
+                self.last_error = f"recv: {e}"
+                break
+            cmd = self.offer_datagram(data, (str(addr[0]), int(addr[1])))
+            if cmd is not None:
+                newest = cmd
+        return newest
+
+    def send(self, seq: int, stamp_ns: int, position_m: FloatArray, force_n: FloatArray) -> bool:
+        """Send a sample to the last host heard from; False if there is none or it failed."""
+        if self.peer is None:
+            return False
+        try:
+            self._sock.sendto(encode_sample(seq, stamp_ns, position_m, force_n), self.peer)
+        except OSError as e:
+            self.send_errors += 1
+            self.last_error = f"send: {e}"
+            return False
+        self.samples_sent += 1
+        return True
+
+    def close(self) -> None:
+        self._sock.close()
