@@ -1,0 +1,303 @@
+"""`vehicle_sim`: the flight controller stand-in as a `dkb run` service.
+
+An AutopilotEmulator (MAVLink on udpin 127.0.0.1:PORT, physics dkb_common/vehicle_model.py)
+flies in a world (dkb_common/world.py); its backward ultrasonic sensor ray casts the world
+from the true pose; the ground truth is published as SimTruth on `sim/truth`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from dkb_common.autopilot import (
+    Autopilot,
+    AutopilotParams,
+    Flavour,
+    VelocityCommand,
+    check_flavour,
+    mode_names,
+)
+from dkb_common.config import ServiceConfig, register_service
+from dkb_common.messages import SimTruth
+from dkb_common.vehicle_model import Vec3, VehicleModelParams, VehicleState, body_to_world
+from dkb_common.world import World, load_world
+from services.runtime import Service
+from services.sim.autopilot_emulator import (
+    MAV_DISTANCE_SENSOR_ULTRASOUND,
+    AutopilotEmulator,
+    DistanceSensorConfig,
+    EmulatorConfig,
+)
+
+MAV_SENSOR_ROTATION_YAW_180 = 4  # MAV_SENSOR_ORIENTATION: facing backwards
+INITIAL_MODE: dict[Flavour, str] = {"px4": "POSCTL", "ardupilot": "GUIDED"}
+SONAR_CONE_RINGS = 2  # rings of rays inside the beam besides the axis
+SONAR_CONE_AZIMUTHS = 8  # rays per ring
+
+
+def _finite_vec3(name: str, v: tuple[float, ...]) -> None:
+    if len(v) != 3 or not all(math.isfinite(c) for c in v):
+        raise ValueError(f"{name}: expected 3 finite numbers, got {list(v)!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class VehicleSimConfig(ServiceConfig):
+    """vehicle_sim keys (units in the names; world frame NWU, body frame FLU)."""
+
+    port: int  # UDP port the emulated autopilot binds on host (explicit: 1..65535)
+    host: str = "127.0.0.1"
+    flavour: str = "ardupilot"
+    world: str = "B"  # a shipped world name ("A", "B", "wall") or a world file path
+    start_position_m: tuple[float, float, float] | None = None  # None: the world's start
+    start_yaw_deg: float | None = None  # None: the world's start yaw
+    initial_mode: str | None = None  # None: GUIDED (ardupilot) or POSCTL (px4)
+    initial_armed: bool = True
+    setpoint_timeout_ms: int | None = None  # None: PX4 1000, ArduPilot 3000
+    px4_loss_mode: str = "LOITER"  # PX4 failsafe mode on set-point loss ("" stays)
+    tau_s: float = 0.25
+    a_max_m_s2: float = 2.0
+    yaw_tau_s: float = 0.1
+    vehicle_radius_m: float = 0.3
+    physics_hz: float = 200.0
+    telemetry_hz: float = 50.0  # LOCAL_POSITION_NED and ATTITUDE
+    truth_hz: float = 100.0
+    sonar: bool = True
+    sonar_mavlink_id: int = 0  # DISTANCE_SENSOR.id
+    sonar_min_m: float = 0.2
+    sonar_max_m: float = 4.0
+    sonar_fov_deg: float = 30.0
+    sonar_noise_m: float = 0.0  # gaussian sigma added to echoes
+    sonar_hz: float = 20.0
+    sonar_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # body FLU
+    seed: int = 0  # noise generator seed
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.port <= 65535:
+            raise ValueError(f"port: {self.port} not in [1, 65535]")
+        if not self.host:
+            raise ValueError("host: must not be empty")
+        flavour = check_flavour(self.flavour)
+        if not self.world:
+            raise ValueError("world: must name a shipped world or a file")
+        if self.start_position_m is not None:
+            _finite_vec3("start_position_m", self.start_position_m)
+        if self.start_yaw_deg is not None and not math.isfinite(self.start_yaw_deg):
+            raise ValueError(f"start_yaw_deg: non-finite {self.start_yaw_deg!r}")
+        if self.initial_mode is not None and self.initial_mode not in mode_names(flavour):
+            raise ValueError(f"initial_mode: unknown {flavour} mode {self.initial_mode!r}")
+        if self.setpoint_timeout_ms is not None and self.setpoint_timeout_ms <= 0:
+            raise ValueError(f"setpoint_timeout_ms: must be > 0, got {self.setpoint_timeout_ms}")
+        if self.px4_loss_mode and self.px4_loss_mode not in mode_names("px4"):
+            raise ValueError(f"px4_loss_mode: unknown PX4 mode {self.px4_loss_mode!r}")
+        for name in ("tau_s", "yaw_tau_s", "sonar_noise_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name}: must be finite and >= 0, got {value!r}")
+        for name, hi in (("a_max_m_s2", 1e3), ("vehicle_radius_m", 10.0),
+                         ("physics_hz", 5000.0), ("telemetry_hz", 1000.0),
+                         ("truth_hz", 1000.0), ("sonar_hz", 1000.0)):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0.0 < value <= hi):
+                raise ValueError(f"{name}: must be in (0, {hi}], got {value!r}")
+        if not 0 <= self.sonar_mavlink_id <= 255:
+            raise ValueError(f"sonar_mavlink_id: {self.sonar_mavlink_id} not in [0, 255]")
+        if not 0.0 <= self.sonar_min_m < self.sonar_max_m <= 655.0:
+            raise ValueError(
+                f"sonar_max_m: need 0 <= sonar_min_m < sonar_max_m <= 655, got "
+                f"{self.sonar_min_m}, {self.sonar_max_m}"
+            )
+        if not (math.isfinite(self.sonar_fov_deg) and 0.0 < self.sonar_fov_deg < 180.0):
+            raise ValueError(f"sonar_fov_deg: must be in (0, 180), got {self.sonar_fov_deg!r}")
+        _finite_vec3("sonar_offset_m", self.sonar_offset_m)
+
+    @property
+    def checked_flavour(self) -> Flavour:
+        return check_flavour(self.flavour)
+
+
+# --------------------------------------------------------------------------- pure parts
+
+
+def sonar_cone(fov_rad: float) -> npt.NDArray[np.float64]:
+    """Unit directions (sensor frame, axis +x) sampling a beam of full angle fov_rad."""
+    dirs = [(1.0, 0.0, 0.0)]
+    for ring in range(1, SONAR_CONE_RINGS + 1):
+        theta = 0.5 * fov_rad * ring / SONAR_CONE_RINGS
+        for k in range(SONAR_CONE_AZIMUTHS):
+            phi = 2.0 * math.pi * k / SONAR_CONE_AZIMUTHS
+            dirs.append(
+                (math.cos(theta), math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi))
+            )
+    return np.array(dirs, dtype=np.float64)
+
+
+def backward_range(
+    world: World,
+    state: VehicleState,
+    cone_body: npt.NDArray[np.float64],
+    offset_body_m: Vec3,
+    max_m: float,
+) -> float:
+    """Nearest echo (m) in a backward-facing beam from the true pose; inf if none within max_m.
+
+    `cone_body` holds the beam's directions in the body frame (already pointing backwards).
+    """
+    yaw = state.yaw_rad
+    origin = np.add(state.position_m, body_to_world(offset_body_m, yaw))
+    c, s = math.cos(yaw), math.sin(yaw)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    ranges = world.raycast(origin, cone_body @ rot.T, max_m)
+    return float(np.min(ranges))
+
+
+class RecordingAutopilot(Autopilot):
+    """The autopilot state machine, remembering the last velocity command it gave."""
+
+    def __init__(self, params: AutopilotParams) -> None:
+        super().__init__(params)
+        self.last_command = VelocityCommand(
+            v_world_m_s=(0.0, 0.0, 0.0), yaw_rate_rad_s=0.0, active=False
+        )
+
+    def tick(self, now_ns: int) -> VelocityCommand:
+        cmd = super().tick(now_ns)
+        self.last_command = cmd  # one reference assignment: safe to read from other threads
+        return cmd
+
+
+class SimEmulator(AutopilotEmulator):
+    """AutopilotEmulator whose commanded velocity is readable (for SimTruth)."""
+
+    def __init__(
+        self,
+        config: EmulatorConfig,
+        *,
+        clock: Callable[[], int],
+        range_provider: Callable[[VehicleState], float | None] | None = None,
+    ) -> None:
+        super().__init__(config, clock=clock, range_provider=range_provider)
+        self._recorder = RecordingAutopilot(config.autopilot)
+        # the emulator has no public hook for its command: install the recording machine
+        self._autopilot = self._recorder
+
+    def command(self) -> VelocityCommand:
+        """The velocity command of the last physics step."""
+        return self._recorder.last_command
+
+
+def emulator_config(cfg: VehicleSimConfig, world: World) -> EmulatorConfig:
+    """The emulator's config from the service's keys and the world's start pose."""
+    flavour = cfg.checked_flavour
+    position = cfg.start_position_m or world.start_position_m
+    yaw = math.radians(cfg.start_yaw_deg) if cfg.start_yaw_deg is not None else world.start_yaw_rad
+    sonar = (
+        DistanceSensorConfig(
+            sensor_id=cfg.sonar_mavlink_id,
+            orientation=MAV_SENSOR_ROTATION_YAW_180,
+            sensor_type=MAV_DISTANCE_SENSOR_ULTRASOUND,
+            min_distance_m=cfg.sonar_min_m,
+            max_distance_m=cfg.sonar_max_m,
+            horizontal_fov_rad=math.radians(cfg.sonar_fov_deg),
+            vertical_fov_rad=math.radians(cfg.sonar_fov_deg),
+            rate_hz=cfg.sonar_hz,
+        )
+        if cfg.sonar
+        else None
+    )
+    return EmulatorConfig(
+        autopilot=AutopilotParams(
+            flavour=flavour,
+            setpoint_timeout_ms=cfg.setpoint_timeout_ms,
+            px4_loss_mode=cfg.px4_loss_mode,
+            initial_mode=cfg.initial_mode or INITIAL_MODE[flavour],
+            initial_armed=cfg.initial_armed,
+        ),
+        vehicle=VehicleModelParams(tau_s=cfg.tau_s, a_max_m_s2=cfg.a_max_m_s2,
+                                   yaw_tau_s=cfg.yaw_tau_s),
+        distance_sensor=sonar,
+        host=cfg.host,
+        port=cfg.port,
+        physics_rate_hz=cfg.physics_hz,
+        telemetry_rate_hz=cfg.telemetry_hz,
+        initial_position_m=(float(position[0]), float(position[1]), float(position[2])),
+        initial_yaw_rad=yaw,
+    )
+
+
+# --------------------------------------------------------------------------- service
+
+
+def run_vehicle_sim(cfg: VehicleSimConfig) -> int:
+    world = load_world(cfg.world)
+    emu_cfg = emulator_config(cfg, world)
+    cone = -sonar_cone(math.radians(cfg.sonar_fov_deg))  # axis -x: backwards
+    rng = np.random.default_rng(cfg.seed)
+
+    def sonar_range(state: VehicleState) -> float | None:
+        d = backward_range(world, state, cone, cfg.sonar_offset_m, cfg.sonar_max_m)
+        if math.isfinite(d) and cfg.sonar_noise_m > 0.0:
+            d = max(0.0, d + float(rng.normal(0.0, cfg.sonar_noise_m)))
+        return d
+
+    with Service(cfg.identity, cfg.session) as svc:
+        emu = SimEmulator(emu_cfg, clock=svc.clock.now_ns, range_provider=sonar_range)
+        truth_out = svc.publisher("sim/truth")
+        collisions = [0, 0]  # episodes, and 1 while in collision (truth thread only writes)
+
+        def publish_truth(_now_ns: int) -> None:
+            t_ns, state = emu.truth_stamped()
+            cmd = emu.command()
+            clearance = world.clearance(state.position_m)
+            collision = clearance < cfg.vehicle_radius_m
+            if collision and not collisions[1]:
+                collisions[0] += 1
+                svc.log.warning("collision at %s (clearance %.3f m)", state.position_m, clearance)
+            collisions[1] = int(collision)
+            truth_out.put(
+                SimTruth(
+                    source=svc.source,
+                    seq=truth_out.next_seq(),
+                    stamp_ns=max(0, t_ns),
+                    position_world_m=np.array(state.position_m),
+                    velocity_world_m_s=np.array(state.velocity_m_s),
+                    yaw_rad=state.yaw_rad,
+                    clearance_m=clearance,
+                    collision=collision,
+                    cmd_vel_world_m_s=np.array(cmd.v_world_m_s),
+                )
+            )
+
+        def report(_now_ns: int) -> None:
+            st = emu.stats()
+            svc.notes.update(
+                {
+                    "mode": st.mode,
+                    "armed": str(st.armed).lower(),
+                    "setpoints_accepted": str(st.setpoints_accepted),
+                    "setpoints_rejected": str(st.setpoints_rejected),
+                    "rejected_by_reason": ",".join(
+                        f"{k}={v}" for k, v in sorted(st.rejected_by_reason.items())
+                    ),
+                    "collisions": str(collisions[0]),
+                    "mavlink": f"udpin:{cfg.host}:{cfg.port}",
+                }
+            )
+
+        svc.every(cfg.truth_hz, publish_truth, name="truth")
+        svc.every(2.0, report, name="report")
+        svc.notes.update({"world": world.name, "flavour": cfg.flavour})
+        emu.start()
+        svc.log.info("autopilot emulator (%s) on udpin:%s:%d in world %s",
+                     cfg.flavour, cfg.host, emu.port, world.name)
+        try:
+            return svc.run()
+        finally:
+            emu.close()
+
+
+register_service("vehicle_sim", VehicleSimConfig, run_vehicle_sim)

@@ -1,0 +1,444 @@
+"""vehicle_sim + velocity_executor as real processes: Zenoh to the executor, MAVLink over
+loopback UDP to the emulated autopilot, ground truth back on `sim/truth`."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from dkb_common import topology
+from dkb_common.messages import (
+    ClockSyncReply,
+    ClockSyncRequest,
+    RangeScan,
+    Record,
+    ServiceStatus,
+    SimTruth,
+    VehicleState,
+    VelocitySetpoint,
+    decode,
+    encode,
+)
+from dkb_common.world import load_world
+from services.launch import Launcher, free_port, router_config, wait_alive
+from services.onboard.velocity_executor import sonar_geometry
+from services.runtime import publisher_qos
+
+pytestmark = pytest.mark.integration
+
+FLEET, VEHICLE = "vt", "v1"
+TIMEOUT_S = 10.0
+WATCHDOG_MS = 200
+HOLD_MARGIN_MS = 150  # stream period + UDP + physics step + truth period, with slack
+START_M = (3.2, 2.4, 0.9)  # world B, north hall: free ahead (+y) and 2.4 m to the wall behind
+START_YAW_DEG = 90.0  # facing west: body forward is world +y
+SONAR_ID = "sonar_back"
+VELOCITY_MODE = {"px4": "OFFBOARD", "ardupilot": "GUIDED"}
+M = TypeVar("M", bound=Record)
+
+
+@dataclass
+class Rig:
+    """Router session, the two processes, and everything they publish, newest last."""
+
+    flavour: str
+    session: zenoh.Session
+    launcher: Launcher
+    cond: threading.Condition = field(default_factory=threading.Condition)
+    truths: deque[SimTruth] = field(default_factory=lambda: deque(maxlen=4000))
+    states: deque[VehicleState] = field(default_factory=lambda: deque(maxlen=1000))
+    scans: deque[RangeScan] = field(default_factory=lambda: deque(maxlen=200))
+    offset_ns: int = 0  # vehicle clock - test clock, from the `clock` queryable
+
+    def on(self, store: deque[Any], msg_type: type[Record]) -> Callable[[zenoh.Sample], None]:
+        def handle(sample: zenoh.Sample) -> None:
+            msg = decode(sample.payload.to_bytes(), msg_type)
+            with self.cond:
+                store.append(msg)
+                self.cond.notify_all()
+
+        return handle
+
+    def wait(self, pred: Callable[[], bool], what: str, timeout_s: float = TIMEOUT_S) -> None:
+        """Wait (woken by every message that arrives) until pred() holds."""
+        deadline = time.monotonic() + timeout_s
+        with self.cond:
+            while not pred():
+                dead = self.launcher.dead()
+                if dead:
+                    raise AssertionError(f"{dead[0].name} exited:\n{dead[0].log_tail()}")
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise AssertionError(f"timed out waiting for {what}")
+                self.cond.wait(timeout=min(remaining, 0.1))
+
+    def truth(self) -> SimTruth:
+        with self.cond:
+            assert self.truths, "no SimTruth yet"
+            return self.truths[-1]
+
+    def status(self, service: str) -> ServiceStatus:
+        k = topology.key("status", FLEET, VEHICLE, service=service)
+        for r in self.session.get(k, timeout=2.0):
+            if r.ok is not None:
+                return decode(r.ok.payload.to_bytes(), ServiceStatus)
+        raise AssertionError(f"no status reply from {service}")
+
+    def note(self, service: str, name: str) -> str:
+        return self.status(service).notes[name]
+
+    def count(self, name: str) -> int:
+        return int(self.note("velocity_executor", name))
+
+    def engaged(self) -> bool:
+        notes = self.status("velocity_executor").notes
+        return notes["mode"] == VELOCITY_MODE[self.flavour] and notes["armed"] == "true"
+
+    def vehicle_now_ns(self) -> int:
+        return time.monotonic_ns() + self.offset_ns
+
+
+class Streamer:
+    """Publishes VelocitySetpoints on cmd/velocity at 50 Hz from the test process."""
+
+    def __init__(self, rig: Rig, v_body: tuple[float, float, float]) -> None:
+        self.rig, self.v_body = rig, v_body
+        t = topology.topic("cmd/velocity")
+        self.pub = rig.session.declare_publisher(
+            topology.key("cmd/velocity", FLEET, VEHICLE), **publisher_qos(t)
+        )
+        self.seq = 0
+        self.last_send_ns = 0
+        self.stopped = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while True:
+            now = time.monotonic_ns()
+            self.pub.put(encode(setpoint(self.rig, self.seq, self.v_body, now)))
+            self.last_send_ns = now
+            self.seq += 1
+            if self.stopped.wait(0.02):  # 50 Hz pacing
+                return
+
+    def stop(self) -> int:
+        """Stop; the test clock when the last set point left."""
+        self.stopped.set()
+        self.thread.join(timeout=2.0)
+        self.pub.undeclare()  # type: ignore[no-untyped-call]
+        return self.last_send_ns
+
+
+def setpoint(
+    rig: Rig, seq: int, v_body: tuple[float, float, float], now_ns: int, *,
+    source: str = "test/joystick", age_ms: float = 0.0,
+) -> VelocitySetpoint:
+    return VelocitySetpoint(
+        source=source,
+        seq=seq,
+        stamp_ns=now_ns,
+        vehicle_stamp_ns=now_ns + rig.offset_ns - int(age_ms * 1e6),
+        vel_body_m_s=np.array(v_body),
+        yaw_rate_rad_s=0.0,
+        boundary_active=False,
+        boundary_stamp_ns=0,
+        input_stamps=(),
+    )
+
+
+def sync_clock(session: zenoh.Session) -> tuple[int, int]:
+    """One exchange with the executor's `clock` queryable -> (offset ns, round trip ns)."""
+    k = topology.key("clock", FLEET, VEHICLE)
+    best: tuple[int, int] | None = None
+    for seq in range(5):
+        req = ClockSyncRequest(source="test/clock", seq=seq, t1_ns=time.monotonic_ns())
+        for r in session.get(k, payload=encode(req), timeout=2.0):
+            t4 = time.monotonic_ns()
+            if r.ok is None:
+                continue
+            rep = decode(r.ok.payload.to_bytes(), ClockSyncReply)
+            assert rep.seq == seq and rep.t1_ns == req.t1_ns
+            rtt = (t4 - rep.t1_ns) - (rep.t3_ns - rep.t2_ns)
+            offset = ((rep.t2_ns - rep.t1_ns) + (rep.t3_ns - t4)) // 2
+            if best is None or rtt < best[1]:
+                best = (offset, rtt)
+    assert best is not None, "no reply from the clock queryable"
+    return best
+
+
+@contextmanager
+def running_rig(workdir: Path, flavour: str) -> Iterator[Rig]:
+    """Router in this process; vehicle_sim and velocity_executor as processes."""
+    router = free_port()
+    mav_port = free_port("udp")
+    session = zenoh.open(router_config(router))
+    subs: list[Any] = []
+    try:
+        with Launcher(workdir) as launcher:
+            rig = Rig(flavour=flavour, session=session, launcher=launcher)
+            for topic, store, msg_type in (
+                ("sim/truth", rig.truths, SimTruth),
+                ("state", rig.states, VehicleState),
+            ):
+                subs.append(session.declare_subscriber(
+                    topology.key(topic, FLEET, VEHICLE), rig.on(store, msg_type)))
+            scan_key = topology.key("scan", FLEET, VEHICLE, sensor=SONAR_ID)
+            subs.append(session.declare_subscriber(scan_key, rig.on(rig.scans, RangeScan)))
+            common = {
+                "identity": {"fleet": FLEET, "vehicle": VEHICLE},
+                "session": {"mode": "peer", "connect": [f"tcp/127.0.0.1:{router}"],
+                            "multicast_scouting": False},
+            }
+            launcher.start("vehicle_sim", {
+                **common,
+                "port": mav_port,
+                "flavour": flavour,
+                "world": "B",
+                "start_position_m": list(START_M),
+                "start_yaw_deg": START_YAW_DEG,
+                # start disarmed outside the velocity mode: the executor must engage
+                "initial_mode": "LOITER" if flavour == "ardupilot" else "POSCTL",
+                "initial_armed": False,
+                "tau_s": 0.25,
+                "a_max_m_s2": 2.0,
+            })
+            launcher.start("velocity_executor", {
+                **common,
+                "mavlink_url": f"udpout:127.0.0.1:{mav_port}",
+                "flavour": flavour,
+                "watchdog_ms": WATCHDOG_MS,
+                "max_age_ms": 300,
+                "arm": True,
+                "link_timeout_ms": 1500,
+                "sonar": [{"sensor_id": SONAR_ID, "mavlink_id": 0, "orientation": 4}],
+            })
+
+            def check() -> None:
+                dead = launcher.dead()
+                if dead:
+                    raise AssertionError(f"{dead[0].name} exited:\n{dead[0].log_tail()}")
+
+            wait_alive(session, FLEET, VEHICLE, ["vehicle_sim", "velocity_executor"],
+                       timeout_s=20.0, check=check)
+            rig.offset_ns, _ = sync_clock(session)
+            yield rig
+    finally:
+        for s in subs:
+            s.undeclare()
+        session.close()  # type: ignore[no-untyped-call]
+
+
+@pytest.fixture(scope="module", params=["ardupilot", "px4"])
+def rig(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
+    """One running pair per flavour, shared by the tests of this module."""
+    flavour: str = request.param
+    with running_rig(tmp_path_factory.mktemp(f"vehicle-{flavour}"), flavour) as r:
+        yield r
+
+
+@pytest.fixture
+def streamers() -> Iterator[list[Streamer]]:
+    """Streamers a test starts; stopped at teardown."""
+    started: list[Streamer] = []
+    try:
+        yield started
+    finally:
+        for s in started:
+            if not s.stopped.is_set():
+                s.stop()
+
+
+def hold_still(rig: Rig) -> None:
+    """Wait until the autopilot commands zero and the vehicle has stopped."""
+    def still() -> bool:
+        t = rig.truths[-1] if rig.truths else None
+        return (t is not None and not np.any(t.cmd_vel_world_m_s)
+                and float(np.linalg.norm(t.velocity_world_m_s)) < 0.01)
+
+    rig.wait(still, "the vehicle to hold still")
+
+
+def truth_at(rig: Rig, stamp_ns: int) -> SimTruth:
+    with rig.cond:
+        return min(rig.truths, key=lambda t: abs(t.stamp_ns - stamp_ns))
+
+
+# --------------------------------------------------------------------------- tests
+
+
+def test_sonar_orientation_bearings() -> None:
+    """MAV_SENSOR_ORIENTATION: YAW_180 and PITCH_180 point back (pi), YAW_90 right, 24 up."""
+    geometry = {o: sonar_geometry(o) for o in (0, 2, 4, 6, 12, 24, 25)}
+    az = {o: g[0] for o, g in geometry.items() if g is not None}
+    assert az[0] == 0.0 and az[4] == pytest.approx(math.pi) and az[12] == pytest.approx(math.pi)
+    assert az[2] == pytest.approx(-math.pi / 2) and az[6] == pytest.approx(math.pi / 2)
+    up, down = geometry[24], geometry[25]
+    assert up is not None and down is not None
+    assert up[1] @ np.array([1.0, 0, 0]) == pytest.approx([0.0, 0.0, 1.0])
+    assert down[1] @ np.array([1.0, 0, 0]) == pytest.approx([0.0, 0.0, -1.0])
+    assert sonar_geometry(100) is None
+
+
+def test_clock_queryable_answers_with_the_vehicle_clock(rig: Rig) -> None:
+    """The executor's `clock` queryable answers; on one host the offset is ~0."""
+    offset, rtt = sync_clock(rig.session)
+    assert rtt < 50_000_000
+    assert abs(offset) < 5_000_000 + rtt
+
+
+def test_executor_engages_the_velocity_mode(rig: Rig) -> None:
+    """Started disarmed outside the velocity mode, the vehicle ends armed in GUIDED/OFFBOARD."""
+    rig.wait(rig.engaged, f"{VELOCITY_MODE[rig.flavour]} and armed")
+    sim = rig.status("vehicle_sim").notes
+    rig.wait(lambda: rig.status("vehicle_sim").notes["mode"] == VELOCITY_MODE[rig.flavour],
+             "the emulator to report the mode")
+    assert rig.status("vehicle_sim").notes["armed"] == "true", sim
+    status = rig.status("velocity_executor")
+    assert status.loop_hz > 40.0  # the stream loop at 50 Hz
+    assert int(status.notes["engage.accepted"]) >= 1
+
+
+def test_forward_setpoint_moves_vehicle_then_it_holds(
+    rig: Rig, streamers: list[Streamer]
+) -> None:
+    """Body forward 0.3 m/s moves the vehicle along +y (yaw 90 deg); state matches the truth;
+    when set points stop the autopilot is told to hold within watchdog_ms + a margin."""
+    rig.wait(rig.engaged, "engaged")
+    hold_still(rig)
+    p0 = rig.truth().position_world_m.copy()
+    holds0 = rig.count("stream.holds")
+    s = Streamer(rig, (0.3, 0.0, 0.0))
+    streamers.append(s)
+    rig.wait(lambda: float(np.linalg.norm(rig.truths[-1].position_world_m - p0)) > 0.2,
+             "the vehicle to move 0.2 m")
+    t = rig.truth()
+    d = t.position_world_m - p0
+    assert d[1] > 0.19 and abs(d[0]) < 0.02 and abs(d[2]) < 0.02, d
+    assert t.cmd_vel_world_m_s == pytest.approx([0.0, 0.3, 0.0], abs=1e-6)
+
+    # VehicleState from the link agrees with the truth at its stamp
+    n0 = len(rig.states)
+    rig.wait(lambda: len(rig.states) >= n0 + 5, "five VehicleStates")
+    with rig.cond:
+        st = rig.states[-1]
+    ref = truth_at(rig, st.stamp_ns)
+    assert abs(ref.stamp_ns - st.stamp_ns) < 20_000_000
+    assert float(np.linalg.norm(st.position_world_m - ref.position_world_m)) < 0.03
+    assert float(np.linalg.norm(st.velocity_world_m_s - ref.velocity_world_m_s)) < 0.1
+    assert st.velocity_body_m_s[0] == pytest.approx(0.3, abs=0.1)
+    assert abs(st.velocity_body_m_s[1]) < 0.05
+    assert st.attitude_rpy_rad[2] == pytest.approx(math.radians(START_YAW_DEG), abs=0.01)
+    assert st.link_ok and st.armed and st.mode == VELOCITY_MODE[rig.flavour]
+
+    t_last = s.stop()
+
+    def held() -> bool:
+        return any(x.stamp_ns > t_last + rig.offset_ns and not np.any(x.cmd_vel_world_m_s)
+                   for x in list(rig.truths)[-50:])
+
+    rig.wait(held, "the autopilot to command zero")
+    with rig.cond:
+        first = next(x for x in rig.truths
+                     if x.stamp_ns > t_last + rig.offset_ns and not np.any(x.cmd_vel_world_m_s))
+    latency_ms = (first.stamp_ns - rig.offset_ns - t_last) / 1e6
+    print(f"\n[{rig.flavour}] hold latency after the last set point: {latency_ms:.1f} ms "
+          f"(watchdog {WATCHDOG_MS} ms)")
+    assert WATCHDOG_MS * 0.9 <= latency_ms <= WATCHDOG_MS + HOLD_MARGIN_MS
+    hold_still(rig)
+    assert rig.count("stream.holds") >= holds0 + 1
+    assert rig.note("velocity_executor", "stream.holding") == "true"
+
+
+def test_stale_and_garbage_setpoints_are_dropped(rig: Rig) -> None:
+    """Stale, future, over-limit, non-finite and garbage set points are counted and never
+    move the vehicle."""
+    rig.wait(rig.engaged, "engaged")
+    hold_still(rig)
+    before = {k: rig.count(f"setpoints.dropped.{k}")
+              for k in ("stale", "future", "over_limit", "invalid")}
+    accepted0 = rig.count("setpoints.accepted")
+    t0 = rig.truth()
+    p0 = t0.position_world_m.copy()
+    pub = rig.session.declare_publisher(topology.key("cmd/velocity", FLEET, VEHICLE))
+    try:
+        good = encode(setpoint(rig, 0, (0.3, 0.0, 0.0), time.monotonic_ns()))
+        wire = msgpack.unpackb(good)
+        wire["msg"]["vel_body_m_s"]["data"] = np.array([math.nan, 0, 0], "<f8").tobytes()
+        non_finite = msgpack.packb(wire, use_bin_type=True)
+        wrong_type = encode(rig.truth())
+        n = 10
+        for i in range(n):
+            now = time.monotonic_ns()
+            src = f"test/bad{i}"  # a new source each: no seq ordering involved
+            pub.put(encode(setpoint(rig, 1, (0.3, 0.0, 0.0), now, source=src, age_ms=1000.0)))
+            pub.put(encode(setpoint(rig, 2, (0.3, 0.0, 0.0), now, source=src, age_ms=-500.0)))
+            pub.put(encode(setpoint(rig, 3, (5.0, 0.0, 0.0), now, source=src)))
+            pub.put(non_finite)
+            pub.put(b"\x00garbage")
+            pub.put(wrong_type)
+        expected = {"stale": n, "future": n, "over_limit": n, "invalid": 3 * n}
+        rig.wait(lambda: all(rig.count(f"setpoints.dropped.{k}") >= before[k] + v
+                             for k, v in expected.items()), "the drops to be counted")
+    finally:
+        pub.undeclare()  # type: ignore[no-untyped-call]
+    after = {k: rig.count(f"setpoints.dropped.{k}") for k in before}
+    assert after == {k: before[k] + v for k, v in expected.items()}
+    assert rig.count("setpoints.accepted") == accepted0
+    # a few more truth samples, then: never commanded, never moved
+    n_now = len(rig.truths)
+    rig.wait(lambda: len(rig.truths) >= n_now + 20, "more truth")
+    with rig.cond:
+        since = [x for x in rig.truths if x.stamp_ns >= t0.stamp_ns]
+    assert len(since) > 20 and all(not np.any(x.cmd_vel_world_m_s) for x in since)
+    assert float(np.linalg.norm(rig.truth().position_world_m - p0)) < 0.005
+
+
+def test_sonar_scan_points_backwards(rig: Rig) -> None:
+    """DISTANCE_SENSOR becomes a one-ray RangeScan on scan/<sonar_id> at bearing pi whose range
+    matches a ray cast backwards in the world."""
+    n0 = len(rig.scans)
+    rig.wait(lambda: len(rig.scans) >= n0 + 3, "three sonar scans")
+    with rig.cond:
+        scan = rig.scans[-1]
+    assert scan.sensor_id == SONAR_ID
+    assert scan.angle_min_rad == pytest.approx(math.pi)
+    assert scan.ranges_m.shape == (1,)
+    assert scan.range_max_m == pytest.approx(4.0)
+    assert scan.coverage_rad == pytest.approx(math.radians(15.0), abs=1e-3)
+    assert np.allclose(scan.mount_rotation, np.eye(3))
+    t = truth_at(rig, scan.stamp_ns)
+    yaw = t.yaw_rad
+    back = np.array([[-math.cos(yaw), -math.sin(yaw), 0.0]])
+    expected = float(load_world("B").raycast(t.position_world_m, back, 4.0)[0])
+    assert math.isfinite(expected)
+    assert float(scan.ranges_m[0]) == pytest.approx(expected, abs=0.05)
+    assert int(rig.note("velocity_executor", "sonar.published")) >= 3
+
+
+def test_link_loss_is_reported(tmp_path: Path) -> None:
+    """Killing the autopilot: the executor reports the link lost in status and VehicleState."""
+    with running_rig(tmp_path, "ardupilot") as r:
+        r.wait(lambda: bool(r.states) and r.states[-1].link_ok, "a VehicleState with link_ok")
+        assert r.note("velocity_executor", "link") == "ok"
+        r.launcher.kill("vehicle_sim")
+        t_kill = time.monotonic()
+        r.launcher.procs.pop("vehicle_sim")  # killed on purpose: not a failure for wait()
+        r.wait(lambda: bool(r.states) and not r.states[-1].link_ok,
+               "a VehicleState with link_ok false", timeout_s=5.0)
+        waited = time.monotonic() - t_kill
+        assert 1.4 < waited < 3.0  # link_timeout_ms 1500 + state loop + margin
+        r.wait(lambda: r.note("velocity_executor", "link") == "lost", "status link lost",
+               timeout_s=1.0)
