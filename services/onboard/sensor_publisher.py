@@ -229,6 +229,7 @@ class LaserReader:
         self.protocol_errors = 0  # status errors and failures outside the client's own count
         self._client_errors_done = 0  # bad frames counted by clients already closed
         self.publish_errors = 0
+        self.clock_syncs = 0
         self.model = ""
         self.clock_sync = "none"
         self.last_error = ""
@@ -259,6 +260,7 @@ class LaserReader:
             f"{p}.publish_errors": str(self.publish_errors),
             f"{p}.model": self.model or "-",
             f"{p}.clock_sync": self.clock_sync,
+            f"{p}.clock_syncs": str(self.clock_syncs),
             f"{p}.last_error": self.last_error[:200] or "-",
         }
 
@@ -337,6 +339,7 @@ class LaserReader:
             self.log.warning("%s: clock sync refused (%s); using arrival times",
                              self.cfg.sensor_id, e)
             return
+        self.clock_syncs += 1
         self.clock_sync = f"tm rtt_ms={cm.rtt_ns / 1e6:.3f}"
 
     def _session(self) -> bool:

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from dkb_common.config import ConfigError, config_from_dict
+from dkb_common.config import ConfigError, config_from_dict, load_config
 from dkb_common.messages import RangeScan, ServiceStatus, SimTruth, decode, encode
 from dkb_common.scip import DKB_SIM_LASER
 from dkb_common.topology import key
@@ -446,6 +446,10 @@ def test_reconnect_after_laser_sim_restart(
         seqs = [m.seq for m, _ in scans.since(0)]
         assert seqs == sorted(seqs)  # one publisher across reconnects: seq keeps counting
         assert abs(forward_range(scans.since(0)[-1][0]) - 1.45) < 0.03
+        t0 = time.monotonic()
+        assert launcher.stop("sensor_publisher") == 0  # SIGTERM: readers end, clean exit
+        assert launcher.stop("laser_sim2") == 0
+        print(f"SIGTERM to exit of both: {time.monotonic() - t0:.2f} s")
     finally:
         truth.close()
         scans.close()
@@ -453,28 +457,51 @@ def test_reconnect_after_laser_sim_restart(
 
 @pytest.mark.integration
 def test_serial_path_over_pty(router: tuple[zenoh.Session, str], launcher: Launcher) -> None:
-    """laser_sim on a pseudo-terminal, sensor_publisher reading it as a serial port; with no
-    pose published yet the scan is cast from the world's start pose."""
+    """laser_sim on a pseudo-terminal, read as a serial port with a field-of-view crop and
+    clustering; a skewed sensor clock re-synced on the way keeps stamps within ms; with no
+    pose published the scan is cast from the world's start pose."""
     session, endpoint = router
     scans = Scans(session, "usb")
     try:
-        sim = launcher.start("laser_sim", sim_config(endpoint, None, pty=True))
+        sim = launcher.start("laser_sim", sim_config(
+            endpoint, None, pty=True, clock_offset_ms=12_345_678, clock_skew_ppm=300.0))
         wait_alive(session, FLEET, VEHICLE, ["laser_sim"], timeout_s=TIMEOUT_S,
                    check=lambda: check_alive(launcher))
         st = None
         deadline = time.monotonic() + TIMEOUT_S
-        while st is None and time.monotonic() < deadline:
+        while st is None and time.monotonic() < deadline:  # each query waits for its reply
             st = status(session, "laser_sim")
         assert st is not None
         path = st.notes["endpoint"]
         assert path.startswith("/dev/") and path in sim.log_tail()
-        launcher.start("sensor_publisher", publisher_config(
-            endpoint, {**laser("usb", path), "fov_deg": [-90.0, 90.0], "cluster": 2}))
-        scans.wait(lambda items: len(items) >= 5, "5 scans over the pty")
-        m = scans.since(0)[-1][0]
+        boot, rpm = int(st.notes["scan_boot_ns"]), int(st.notes["scan_rpm"])
+        launcher.start("sensor_publisher", publisher_config(endpoint, {
+            **laser("usb", path), "fov_deg": [-90.0, 90.0], "cluster": 2,
+            "clock_resync_s": 0.4, "clock_sync_samples": 4,
+        }))
+        pub = wait_status(session, "sensor_publisher",
+                          lambda s: note_int(s, "laser.usb.clock_syncs") >= 3, scans, launcher)
+        got = scans.since(0)
+        m = got[-1][0]
         assert m.ranges_m.size == 361  # steps 180..900 (fov -90..90 deg), cluster 2
+        assert m.angle_min_rad == pytest.approx(math.radians(-90.0))
         assert m.angle_increment_rad == pytest.approx(math.radians(0.5))
         start = load_world("A").start_position_m[0]
         assert forward_range(m) == pytest.approx(WALL_X_M - start - 0.05, abs=0.01)
+        stamps = [msg.stamp_ns for msg, _ in got]
+        assert stamps == sorted(stamps) and len(stamps) >= 20
+        err_ms = [abs(s - true_scan_start_ns(s, boot, rpm)) / MS for s in stamps]
+        print(f"\npty: {len(stamps)} scans, {pub.notes['laser.usb.clock_syncs']} clock syncs, "
+              f"stamp error max {max(err_ms):.3f} ms")
+        assert max(err_ms) < 3.0
+        assert note_int(pub, "laser.usb.protocol_errors") == 0
     finally:
         scans.close()
+
+
+def test_deploy_configs_load() -> None:
+    """The example configs under deploy/sim load with every key they show."""
+    root = Path(__file__).resolve().parents[2] / "deploy" / "sim"
+    for cls, name in ((LaserSimConfig, "laser_sim"), (SensorPublisherConfig, "sensor_publisher")):
+        cfg = load_config(cls, str(root / f"{name}.toml"), defaults=[f"identity.name={name}"])
+        assert cfg.identity.name == name
