@@ -67,6 +67,9 @@ class MonotonicClock:
 # --------------------------------------------------------------------------- session
 
 
+LOOPBACK_LISTEN = "tcp/127.0.0.1:0"
+
+
 def zenoh_config(cfg: SessionConfig) -> zenoh.Config:
     """The zenoh.Config for `cfg`: explicit endpoints, multicast scouting as configured."""
     conf = (
@@ -75,6 +78,10 @@ def zenoh_config(cfg: SessionConfig) -> zenoh.Config:
     conf.insert_json5("mode", json.dumps(cfg.mode))
     if cfg.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+    elif cfg.mode == "peer" and cfg.zenoh_config_file is None:
+        # Zenoh's own default listens on every interface; without explicit endpoints a dkb
+        # peer only accepts connections from this host
+        conf.insert_json5("listen/endpoints", json.dumps([LOOPBACK_LISTEN]))
     if cfg.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
