@@ -432,7 +432,7 @@ def test_link_loss_is_reported(tmp_path: Path) -> None:
     """Killing the autopilot: the executor reports the link lost in status and VehicleState."""
     with running_rig(tmp_path, "ardupilot") as r:
         r.wait(lambda: bool(r.states) and r.states[-1].link_ok, "a VehicleState with link_ok")
-        assert r.note("velocity_executor", "link") == "ok"
+        r.wait(lambda: r.note("velocity_executor", "link") == "ok", "status link ok")
         r.launcher.kill("vehicle_sim")
         t_kill = time.monotonic()
         r.launcher.procs.pop("vehicle_sim")  # killed on purpose: not a failure for wait()
