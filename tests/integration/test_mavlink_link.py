@@ -230,7 +230,7 @@ def test_distance_sensor_backward(make_rig: Callable[..., Rig], flavour: str) ->
     rig.wait(lambda: (d := rig.link.distance()) is not None and d.distance_m == 1.5)
     d = rig.link.distance()
     assert d is not None
-    assert d.orientation == 12
+    assert d.orientation == 4  # MAV_SENSOR_ROTATION_YAW_180
     assert d.range_m == pytest.approx(1.5)
     assert d.min_distance_m == pytest.approx(0.2) and d.max_distance_m == pytest.approx(4.0)
     assert d.horizontal_fov_rad > 0.0 and d.vertical_fov_rad > 0.0
