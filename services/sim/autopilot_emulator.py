@@ -20,6 +20,7 @@ from dkb_common.autopilot import (
     AutopilotParams,
     PositionTargetLocalNed,
     SetpointVerdict,
+    VelocityCommand,
     decode_do_set_mode,
 )
 from dkb_common.vehicle_model import (
@@ -158,6 +159,8 @@ class AutopilotEmulator:
         self._threads: list[threading.Thread] = []
         self._conn: Any = None
         self._autopilot = Autopilot(config.autopilot)
+        self._command = VelocityCommand(v_world_m_s=(0.0, 0.0, 0.0), yaw_rate_rad_s=0.0,
+                                        active=False)
         self._state = VehicleState(
             position_m=config.initial_position_m, yaw_rad=config.initial_yaw_rad
         )
@@ -231,6 +234,11 @@ class AutopilotEmulator:
         with self._lock:
             return self._state
 
+    def command(self) -> VelocityCommand:
+        """The velocity the autopilot commanded in the last physics step (zero when holding)."""
+        with self._lock:
+            return self._command
+
     def truth_stamped(self) -> tuple[int, VehicleState]:
         """(simulation time ns on the emulator's clock, true state)."""
         with self._lock:
@@ -268,6 +276,7 @@ class AutopilotEmulator:
         while self._sim_ns + self._dt_ns <= now_ns:
             self._sim_ns += self._dt_ns
             cmd = self._autopilot.tick(self._sim_ns)
+            self._command = cmd
             self._state = step(
                 self._state, cmd.v_world_m_s, cmd.yaw_rate_rad_s, dt_s, self.config.vehicle
             )

@@ -8,17 +8,14 @@ from the true pose; the ground truth is published as SimTruth on `sim/truth`.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
 from dkb_common.autopilot import (
-    Autopilot,
     AutopilotParams,
     Flavour,
-    VelocityCommand,
     check_flavour,
     mode_names,
 )
@@ -155,41 +152,6 @@ def backward_range(
     return float(np.min(ranges))
 
 
-class RecordingAutopilot(Autopilot):
-    """The autopilot state machine, remembering the last velocity command it gave."""
-
-    def __init__(self, params: AutopilotParams) -> None:
-        super().__init__(params)
-        self.last_command = VelocityCommand(
-            v_world_m_s=(0.0, 0.0, 0.0), yaw_rate_rad_s=0.0, active=False
-        )
-
-    def tick(self, now_ns: int) -> VelocityCommand:
-        cmd = super().tick(now_ns)
-        self.last_command = cmd  # one reference assignment: safe to read from other threads
-        return cmd
-
-
-class SimEmulator(AutopilotEmulator):
-    """AutopilotEmulator whose commanded velocity is readable (for SimTruth)."""
-
-    def __init__(
-        self,
-        config: EmulatorConfig,
-        *,
-        clock: Callable[[], int],
-        range_provider: Callable[[VehicleState], float | None] | None = None,
-    ) -> None:
-        super().__init__(config, clock=clock, range_provider=range_provider)
-        self._recorder = RecordingAutopilot(config.autopilot)
-        # the emulator has no public hook for its command: install the recording machine
-        self._autopilot = self._recorder
-
-    def command(self) -> VelocityCommand:
-        """The velocity command of the last physics step."""
-        return self._recorder.last_command
-
-
 def emulator_config(cfg: VehicleSimConfig, world: World) -> EmulatorConfig:
     """The emulator's config from the service's keys and the world's start pose."""
     flavour = cfg.checked_flavour
@@ -245,7 +207,7 @@ def run_vehicle_sim(cfg: VehicleSimConfig) -> int:
         return d
 
     with Service(cfg.identity, cfg.session) as svc:
-        emu = SimEmulator(emu_cfg, clock=svc.clock.now_ns, range_provider=sonar_range)
+        emu = AutopilotEmulator(emu_cfg, clock=svc.clock.now_ns, range_provider=sonar_range)
         truth_out = svc.publisher("sim/truth")
         collisions = [0, 0]  # episodes, and 1 while in collision (truth thread only writes)
 
