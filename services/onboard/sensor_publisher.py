@@ -20,6 +20,7 @@ import numpy as np
 import numpy.typing as npt
 
 from dkb_common.config import CHUNK_RE, ServiceConfig, register_service
+from dkb_common.frames import rotation_from_rpy_deg
 from dkb_common.messages import RangeScan
 from dkb_common.scip import ScipError, SensorParams
 from services.drivers.scip_client import ScipClient, ScipScan
@@ -31,22 +32,6 @@ RATE_WINDOW_SCANS = 36  # measured rate: over about one second of a 35 Hz laser
 
 
 # --------------------------------------------------------------------------- pure helpers
-
-
-def rotation_from_rpy_deg(rpy_deg: tuple[float, float, float]) -> F64:
-    """Sensor -> body rotation R = Rz(yaw) Ry(pitch) Rx(roll), angles in degrees."""
-    r, p, y = (math.radians(a) for a in rpy_deg)
-    cr, sr = math.cos(r), math.sin(r)
-    cp, sp = math.cos(p), math.sin(p)
-    cy, sy = math.cos(y), math.sin(y)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ],
-        dtype=np.float64,
-    )
 
 
 def fov_steps(params: SensorParams, fov_deg: tuple[float, float] | None) -> tuple[int, int]:

@@ -16,6 +16,7 @@ import numpy as np
 import numpy.typing as npt
 
 from dkb_common.config import ServiceConfig, register_service
+from dkb_common.frames import rotation_from_rpy_deg
 from dkb_common.messages import SimTruth
 from dkb_common.scip import (
     CODE_MEASUREMENT_ERROR,
@@ -25,7 +26,6 @@ from dkb_common.scip import (
     m_to_mm_codes,
 )
 from dkb_common.world import World, WorldError, load_world
-from services.onboard.sensor_publisher import rotation_from_rpy_deg
 from services.runtime import Service
 from services.sim.scip_server import ScipPtyServer, ScipServer
 

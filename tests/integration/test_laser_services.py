@@ -15,6 +15,7 @@ import pytest
 import zenoh
 
 from dkb_common.config import ConfigError, config_from_dict, load_config
+from dkb_common.frames import rotation_from_rpy_deg
 from dkb_common.messages import RangeScan, ServiceStatus, SimTruth, decode, encode
 from dkb_common.scip import DKB_SIM_LASER
 from dkb_common.topology import key
@@ -24,7 +25,6 @@ from services.onboard.sensor_publisher import (
     SensorPublisherConfig,
     backoff_s,
     fov_steps,
-    rotation_from_rpy_deg,
 )
 from services.sim.laser_sim import LaserScene, LaserSimConfig, Pose
 
