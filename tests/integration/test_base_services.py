@@ -1,0 +1,428 @@
+"""boundary, joystick and haptic_sim as real processes; the test process plays the vehicle
+(wall scans, state, the clock queryable) and watches set points, boundaries and statuses."""
+
+from __future__ import annotations
+
+import importlib
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from dkb_common import topology
+from dkb_common.config import ConfigError, ServiceIdentity, SessionConfig, load_config
+from dkb_common.field_wire import rot_z
+from dkb_common.messages import (
+    Boundary,
+    RangeScan,
+    ServiceStatus,
+    VehicleState,
+    VelocitySetpoint,
+    encode,
+)
+from services.drivers.haptic import UdpDeviceEndpoint, UdpHapticDevice
+from services.launch import Launcher, free_port, router_config, wait_alive
+from services.runtime import Service, publisher_qos
+
+pytestmark = pytest.mark.integration
+
+FLEET, VEHICLE = "bt", "v1"
+SERVICES = ("boundary", "joystick", "haptic_sim")
+TIMEOUT_S = 15.0
+WALL_M = 1.0  # laser (at the body origin) to the wall straight ahead
+V_MAX, D_SF, D_TH = 0.5, 0.6, 1.0
+BOUND_M_S = V_MAX * (WALL_M - D_SF) / D_TH  # eq. 5 at the wall: 0.2 m/s
+K1 = 0.1
+PUSH_N = 4.0  # k1 f = 0.4 m/s, beyond the bound
+V_BODY = (0.2, 0.0, 0.0)
+YAW_RATE = 0.1
+SCAN_HZ, STATE_HZ = 35.0, 50.0
+N_RAYS, ANGLE_MIN, INC = 1081, math.radians(-135.0), math.radians(0.25)
+
+
+def _stale(name: str) -> float:
+    limit = topology.topic(name).stale_after_ms
+    assert limit is not None
+    return limit
+
+
+def wall_ranges() -> np.ndarray[Any, np.dtype[np.float32]]:
+    """The paper's laser (270 deg, 0.25 deg, 4 m) facing a flat wall WALL_M ahead."""
+    a = ANGLE_MIN + INC * np.arange(N_RAYS)
+    c = np.cos(a)
+    r = np.where(c > 1e-6, WALL_M / np.where(c > 1e-6, c, 1.0), np.inf)
+    r[r > 4.0] = np.inf
+    return r.astype(np.float32)
+
+
+@dataclass
+class Vehicle:
+    """The test's stand-in for the vehicle: a runtime Service with two loops and a queryable."""
+
+    svc: Service
+    scans_on: threading.Event = field(default_factory=threading.Event)
+    cond: threading.Condition = field(default_factory=threading.Condition)
+    setpoints: deque[tuple[int, VelocitySetpoint]] = field(default_factory=lambda: deque(
+        maxlen=2000))
+    boundaries: deque[tuple[int, Boundary]] = field(default_factory=lambda: deque(maxlen=2000))
+    scans_sent: deque[int] = field(default_factory=lambda: deque(maxlen=2000))
+    thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        svc = self.svc
+        svc.serve_clock()
+        scan_out = svc.publisher("scan", sensor="laser")
+        state_out = svc.publisher("state")
+        ranges = wall_ranges()
+
+        def scan_tick(now: int) -> None:
+            if not self.scans_on.is_set():
+                return
+            scan_out.put(RangeScan(
+                source=f"{svc.source}/laser", seq=scan_out.next_seq(), stamp_ns=now,
+                sensor_id="laser", angle_min_rad=ANGLE_MIN, angle_increment_rad=INC,
+                ranges_m=ranges, range_max_m=4.0, coverage_rad=math.radians(5.0),
+                mount_offset_m=np.zeros(3), mount_rotation=np.eye(3),
+            ))
+            self.scans_sent.append(now)
+
+        def state_tick(now: int) -> None:
+            v = np.array(V_BODY)
+            state_out.put(VehicleState(
+                source=svc.source, seq=state_out.next_seq(), stamp_ns=now,
+                position_world_m=np.zeros(3), velocity_world_m_s=v, velocity_body_m_s=v,
+                attitude_rpy_rad=np.zeros(3), yaw_rate_rad_s=YAW_RATE, armed=True,
+                mode="GUIDED", link_ok=True,
+            ))
+
+        svc.every(SCAN_HZ, scan_tick, name="scan")
+        svc.every(STATE_HZ, state_tick, name="state")
+        svc.subscribe("cmd/velocity", VelocitySetpoint, self._store(self.setpoints))
+        svc.subscribe("boundary", Boundary, self._store(self.boundaries))
+        self.scans_on.set()
+        self.thread = threading.Thread(target=svc.run, daemon=True)
+        self.thread.start()
+
+    def _store(self, store: deque[Any]) -> Callable[[Any, str], None]:
+        def handle(msg: Any, _key: str) -> None:
+            now = self.svc.clock.now_ns()
+            with self.cond:
+                store.append((now, msg))
+                self.cond.notify_all()
+
+        return handle
+
+    def stop(self) -> None:
+        self.svc.stop()
+        if self.thread is not None:
+            self.thread.join(timeout=5.0)
+
+
+@dataclass
+class Rig:
+    vehicle: Vehicle
+    launcher: Launcher
+
+    def wait(self, pred: Callable[[], bool], what: str, timeout_s: float = TIMEOUT_S) -> None:
+        """Wait, woken by every set point or boundary that arrives, until pred() holds."""
+        deadline = time.monotonic() + timeout_s
+        with self.vehicle.cond:
+            while not pred():
+                self.check_alive()
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise AssertionError(f"timed out waiting for {what}")
+                self.vehicle.cond.wait(timeout=min(remaining, 0.1))
+
+    def check_alive(self) -> None:
+        dead = self.launcher.dead()
+        if dead:
+            raise AssertionError(f"{dead[0].name} exited:\n{dead[0].log_tail(40)}")
+
+    def status(self, service: str) -> ServiceStatus:
+        replies = self.vehicle.svc.query("status", ServiceStatus, service=service, timeout_s=2.0)
+        assert replies, f"no status reply from {service}"
+        return replies[0]
+
+    def wait_status(self, service: str, pred: Callable[[ServiceStatus], bool],
+                    what: str) -> ServiceStatus:
+        """Query the status until pred holds (each query waits for its reply)."""
+        deadline = time.monotonic() + TIMEOUT_S
+        last = None
+        while time.monotonic() < deadline:
+            self.check_alive()
+            last = self.status(service)
+            if pred(last):
+                return last
+        raise AssertionError(f"{service}: {what} never held; last notes: {last and last.notes}")
+
+    def setpoints_since(self, t_ns: int) -> list[tuple[int, VelocitySetpoint]]:
+        with self.vehicle.cond:
+            return [(t, m) for t, m in self.vehicle.setpoints if t >= t_ns]
+
+    def boundaries_since(self, t_ns: int) -> list[tuple[int, Boundary]]:
+        with self.vehicle.cond:
+            return [(t, m) for t, m in self.vehicle.boundaries if t >= t_ns]
+
+
+def _configs(router: int, haptic_port: int) -> dict[str, dict[str, Any]]:
+    def base() -> dict[str, Any]:
+        return {
+            "identity": {"fleet": FLEET, "vehicle": VEHICLE},
+            "session": {"connect": [f"tcp/127.0.0.1:{router}"], "lease_ms": 2000},
+        }
+
+    return {
+        "boundary": {**base(), "dkb": {"v_max_m_s": V_MAX, "d_sf_m": D_SF, "d_th_m": D_TH}},
+        "joystick": {**base(), "k1": K1, "k2": 0.1,
+                     "device": {"kind": "udp", "host": "127.0.0.1", "port": haptic_port}},
+        "haptic_sim": {**base(), "port": haptic_port, "pilot": "constant",
+                       "pilot_params": {"force_n": [PUSH_N, 0.0, 0.0]}},
+    }
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
+    port = free_port()
+    router = zenoh.open(router_config(port))
+    vehicle = Vehicle(Service(
+        ServiceIdentity(fleet=FLEET, vehicle=VEHICLE, name="vehicle"),
+        SessionConfig(connect=(f"tcp/127.0.0.1:{port}",), lease_ms=2000),
+    ))
+    try:
+        with Launcher(tmp_path_factory.mktemp("base")) as launcher:
+            vehicle.start()
+            configs = _configs(port, free_port("udp"))
+            for name in SERVICES:
+                launcher.start(name, configs[name])
+            r = Rig(vehicle, launcher)
+            wait_alive(vehicle.svc.session, FLEET, VEHICLE, SERVICES, timeout_s=TIMEOUT_S,
+                       check=r.check_alive)
+            yield r
+    finally:
+        vehicle.stop()
+        vehicle.svc.close()
+        router.close()  # type: ignore[no-untyped-call]
+
+
+def _limited_setpoints(rig: Rig) -> None:
+    """Wait until the pushing pilot's set points ride the boundary."""
+    rig.vehicle.scans_on.set()
+    t0 = time.monotonic_ns()
+    rig.wait(lambda: any(m.boundary_active and m.vel_body_m_s[0] > 0.15
+                         for _, m in rig.setpoints_since(t0)[-5:]),
+             "set points limited at the wall")
+
+
+def test_boundary_rate_and_compensation(rig: Rig) -> None:
+    """Boundaries come at the scan rate, compensated for the vehicle's motion and yaw."""
+    _limited_setpoints(rig)
+    t0 = time.monotonic_ns()
+    rig.wait(lambda: len(rig.boundaries_since(t0)) >= 71, "two seconds of boundaries")
+    got = rig.boundaries_since(t0)
+    span_s = (got[-1][0] - got[0][0]) / 1e9
+    rate = (len(got) - 1) / span_s
+    lat_ms = np.array([(t - max(s for _, s in b.scan_stamps)) / 1e6 for t, b in got])
+    comp_ms = np.array([b.compensation_s * 1e3 for _, b in got])
+    print(f"\nboundary: {rate:.1f} Hz over {span_s:.2f} s; scan -> boundary at the vehicle "
+          f"p50 {np.percentile(lat_ms, 50):.2f} ms p99 {np.percentile(lat_ms, 99):.2f} ms; "
+          f"compensation p50 {np.percentile(comp_ms, 50):.1f} ms")
+    assert 30.0 <= rate <= 40.0
+    for _, b in got:
+        assert b.compensation_s > 0.0 and b.state_stamp_ns > 0
+        assert [s for s, _ in b.scan_stamps] == ["laser"]
+        (seg,) = b.segments
+        dt = b.compensation_s
+        # the returns move by -v dt and turn by -w dt (the body's motion meanwhile)
+        assert seg.offset_body_m[0] == pytest.approx(-V_BODY[0] * dt, abs=2e-4)
+        np.testing.assert_allclose(seg.rotation_body_sensor, rot_z(-YAW_RATE * dt), atol=1e-9)
+        assert b.params["d_sf_m"] == D_SF and b.params["mode"] == "strict"
+    st = rig.status("boundary")
+    print(f"boundary status: {dict(st.notes)}")
+    assert st.notes["compensation"].startswith("on")
+    assert "offset_ms" in st.notes["clock"]
+
+
+def test_setpoints_limited_near_the_wall(rig: Rig) -> None:
+    """A constant push gives set points at ~50 Hz, limited to eq. 5's speed at the wall."""
+    _limited_setpoints(rig)
+    js0, hs0 = rig.status("joystick"), rig.status("haptic_sim")
+    t0 = time.monotonic_ns()
+    rig.wait(lambda: len(rig.setpoints_since(t0)) >= 101, "two seconds of set points")
+    got = rig.setpoints_since(t0)
+    span_s = (got[-1][0] - got[0][0]) / 1e9
+    rate = (len(got) - 1) / span_s
+    lat_ms = np.array([(t - m.stamp_ns) / 1e6 for t, m in got])
+    vx = np.array([m.vel_body_m_s[0] for _, m in got])
+    print(f"\nset points: {rate:.1f} Hz; joystick -> vehicle p50 {np.percentile(lat_ms, 50):.2f} "
+          f"ms p99 {np.percentile(lat_ms, 99):.2f} ms; v_x {vx.min():.4f}..{vx.max():.4f} m/s "
+          f"(bound {BOUND_M_S:.3f})")
+    assert 45.0 <= rate <= 55.0
+    assert all(m.boundary_active for _, m in got)
+    assert vx.max() <= BOUND_M_S + 0.005
+    assert vx.min() > 0.15  # riding the boundary, not stopped
+    for _, m in got:
+        assert np.all(np.isfinite(m.vel_body_m_s)) and m.boundary_stamp_ns > 0
+        assert abs(m.vehicle_stamp_ns - m.stamp_ns) < 5_000_000  # one host: offset ~0
+        assert ("laser", m.input_stamps[0][1]) == m.input_stamps[0]
+    js = rig.status("joystick")
+    hs = rig.status("haptic_sim")
+    for name, a, b in (("joystick", js0, js), ("haptic_sim", hs0, hs)):
+        ticks = [int(x.notes["loop.tick"].split("ticks=")[1].split()[0]) for x in (a, b)]
+        window_hz = (ticks[1] - ticks[0]) / max(b.uptime_s - a.uptime_s, 1e-9)
+        print(f"{name}: loop {b.loop_hz:.1f} Hz (last 64 ticks), {window_hz:.1f} Hz over the "
+              f"window, overruns {b.overruns - a.overruns} of {ticks[1] - ticks[0]} ticks in the "
+              f"window ({b.overruns} since start); notes {dict(b.notes)}")
+    assert js.notes["fail_safe"] == "none"
+    assert js.loop_hz > 800.0 and hs.loop_hz > 800.0
+    assert hs.notes["pilot.phase"] == "push" and hs.notes["pilot.completed"] == "false"
+
+
+def test_stale_scans_fail_safe(rig: Rig) -> None:
+    """Scans stop: set points drop to zero within the stale limits and the joystick says why."""
+    _limited_setpoints(rig)
+    rig.vehicle.scans_on.clear()
+    try:
+        t_stop = rig.vehicle.scans_sent[-1]
+        rig.wait(lambda: any(not np.any(m.vel_body_m_s) for _, m in rig.setpoints_since(t_stop)),
+                 "a zero set point", timeout_s=5.0)
+        t_zero = next(t for t, m in rig.setpoints_since(t_stop) if not np.any(m.vel_body_m_s))
+        delay_ms = (t_zero - t_stop) / 1e6
+        limit_ms = _stale("scan") + _stale("boundary") + 1000.0 / 50.0
+        print(f"\nlast scan -> zero set point: {delay_ms:.0f} ms (stale limits + one set-point "
+              f"period {limit_ms:.0f} ms)")
+        assert delay_ms <= limit_ms + 250.0
+        later = rig.setpoints_since(t_zero)
+        assert all(not np.any(m.vel_body_m_s) for _, m in later)
+        js = rig.wait_status("joystick", lambda s: s.notes["fail_safe"] != "none", "fail safe")
+        assert js.notes["fail_safe"] in ("boundary stale", "no boundary")
+        bs = rig.status("boundary")
+        assert bs.notes["last_skip"] == "no fresh scan"
+    finally:
+        rig.vehicle.scans_on.set()
+    _limited_setpoints(rig)
+    js = rig.wait_status("joystick", lambda s: s.notes["fail_safe"] == "none", "recovery")
+    assert int(js.notes["fail_safe_episodes"]) >= 2  # start-up, then the stale scans
+
+
+def _counter(st: ServiceStatus, key: str) -> tuple[int, int]:
+    (c,) = [i for i in st.inputs if i.key == key]
+    return c.received, c.invalid
+
+
+def test_garbage_is_counted_and_nothing_crashes(rig: Rig) -> None:
+    """Bad bytes on boundary, state and scan/x are counted invalid; the services go on."""
+    _limited_setpoints(rig)
+    session = rig.vehicle.svc.session
+    keys = {n: topology.key(n, FLEET, VEHICLE) for n in ("boundary", "state")}
+    keys["scan"] = topology.key("scan", FLEET, VEHICLE, sensor="x")
+    scan_pattern = topology.key_pattern("scan", FLEET, VEHICLE)
+    before_j = rig.status("joystick")
+    before_b = rig.status("boundary")
+    pubs = {n: session.declare_publisher(k, **publisher_qos(topology.topic(n)))
+            for n, k in keys.items()}
+    bad_boundary = Boundary(source="intruder/x", seq=0, stamp_ns=1, segments=(), params={},
+                            scan_stamps=(), state_stamp_ns=0, compensation_s=0.0)
+    try:
+        for p in pubs.values():
+            for payload in (b"", b"\x93garbage", b"\xff" * 300, encode(bad_boundary)):
+                p.put(payload)
+    finally:
+        for p in pubs.values():
+            p.undeclare()  # type: ignore[no-untyped-call]
+    # each input sees 4 payloads; the Boundary bytes are valid only on `boundary`
+    j = rig.wait_status("joystick", lambda s: _counter(s, keys["boundary"])[0] >= _counter(
+        before_j, keys["boundary"])[0] + 4 and _counter(s, keys["state"])[1] >= _counter(
+        before_j, keys["state"])[1] + 4, "garbage counted")
+    assert _counter(j, keys["boundary"])[1] - _counter(before_j, keys["boundary"])[1] == 3
+    b = rig.wait_status("boundary", lambda s: _counter(s, scan_pattern)[1] >= _counter(
+        before_b, scan_pattern)[1] + 4 and _counter(s, keys["state"])[1] >= _counter(
+        before_b, keys["state"])[1] + 4, "garbage counted")
+    print(f"\njoystick inputs: {j.inputs}\nboundary inputs: {b.inputs}")
+    assert int(j.notes["boundary_rejected"]) >= 1  # the empty Boundary decoded but was refused
+    rig.check_alive()
+    _limited_setpoints(rig)  # still flying on the wall's boundary
+
+
+def test_udp_device_round_trip() -> None:
+    """Host and device ends of the UDP protocol over loopback: commands in, samples back."""
+    ep = UdpDeviceEndpoint("127.0.0.1", 0)
+    try:
+        host, port = ep.address
+        with UdpHapticDevice(host, port) as dev:
+            assert dev.read() is None
+            cond = threading.Condition()
+
+            def wait(pred: Callable[[], bool]) -> None:
+                deadline = time.monotonic() + TIMEOUT_S
+                with cond:
+                    while not pred():
+                        assert time.monotonic() < deadline, "timed out"
+                        cond.wait(0.005)
+
+            wait(lambda: ep.poll() is not None)  # the zero command sent on connect
+            assert ep.peer is not None
+            applied = dev.command(np.array([0.01, 0.2, -0.01]))
+            np.testing.assert_allclose(applied, [0.01, 0.06, -0.01])  # clipped to the workspace
+            got: list[Any] = []
+
+            def command_arrived() -> bool:
+                cmd = ep.poll()
+                if cmd is not None:
+                    got.append(cmd)
+                return bool(got)
+
+            wait(command_arrived)
+            np.testing.assert_allclose(got[-1].servo_ref_m, applied)
+            ep.send(3, 99, np.array([0.001, 0.0, 0.0]), np.array([1.0, 2.0, 3.0]))
+            wait(lambda: dev.read() is not None)
+            s = dev.read()
+            assert s is not None and s.seq == 3 and s.stamp_ns == 99
+            np.testing.assert_allclose(s.force_n, [1.0, 2.0, 3.0])
+    finally:
+        ep.close()
+
+
+DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "sim"
+
+
+@pytest.mark.parametrize(
+    ("service", "cls_path", "override", "needle"),
+    [
+        ("boundary", "services.base.boundary_service:BoundaryConfig", "dkb.d_sf_m=-1",
+         "dkb.d_sf_m: must be finite and > 0"),
+        ("boundary", "services.base.boundary_service:BoundaryConfig", "dkb.mode='loose'",
+         "dkb.mode: 'loose' not one of"),
+        ("joystick", "services.base.joystick:JoystickConfig", "k1=0", "k1: must be finite"),
+        ("joystick", "services.base.joystick:JoystickConfig", "device.port=0",
+         "device.port: 0 not in"),
+        ("joystick", "services.base.joystick:JoystickConfig", "setpoint_hz=10",
+         "setpoint_hz: 10.0 below 20"),
+        ("haptic_sim", "services.sim.haptic_sim:HapticSimConfig", "pilot='lazy'",
+         "pilot: 'lazy' not one of"),
+        ("haptic_sim", "services.sim.haptic_sim:HapticSimConfig", "world='nowhere'",
+         "world:"),
+        ("haptic_sim", "services.sim.haptic_sim:HapticSimConfig", "pilot_params.bogus=1",
+         "pilot_params: pilot 'waypoint_course': bad parameters"),
+    ],
+)
+def test_deploy_configs_load_and_bad_values_name_the_key(
+    service: str, cls_path: str, override: str, needle: str
+) -> None:
+    """The example configs load; a bad value is one error naming the file and the key."""
+    module, name = cls_path.split(":")
+    cls = getattr(importlib.import_module(module), name)
+    path = str(DEPLOY / f"{service}.toml")
+    cfg = load_config(cls, path, defaults=[f"identity.name={service}"])
+    assert cfg.identity.name == service
+    with pytest.raises(ConfigError, match=needle.replace("(", r"\(")) as err:
+        load_config(cls, path, [override], defaults=[f"identity.name={service}"])
+    assert f"{service}.toml" in str(err.value)
