@@ -50,7 +50,7 @@ def test_scenario_a_strict_attempts_at_the_wall(tmp_path: Path) -> None:
     rep = _fly(tmp_path, scenario="A", mode="strict", pilot_params=ATTEMPTS)
     print(json.dumps(rep))
     assert rep["collisions"] == 0
-    assert int(rep["pilot"].get("pilot.attempts", "0")) >= 5  # type: ignore[union-attr]
+    assert int(rep["pilot"].get("pilot.attempts_made", "0")) >= 5  # type: ignore[union-attr]
     assert rep["completed"] is True
     assert rep["min_clearance_m"] >= 0.6 - OVERSHOOT_M  # type: ignore[operator]
     assert rep["boundary_active_s"] > 5.0  # type: ignore[operator]
@@ -61,7 +61,7 @@ def test_scenario_a_paper_head_on(tmp_path: Path) -> None:
     rep = _fly(tmp_path, scenario="A", mode="paper", head_on_only=True, pilot_params=ATTEMPTS)
     print(json.dumps(rep))
     assert rep["collisions"] == 0
-    assert int(rep["pilot"].get("pilot.attempts", "0")) >= 5  # type: ignore[union-attr]
+    assert int(rep["pilot"].get("pilot.attempts_made", "0")) >= 5  # type: ignore[union-attr]
     assert rep["min_clearance_m"] >= 0.6 - OVERSHOOT_M  # type: ignore[operator]
 
 
