@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP_RUN := $(VENV)/.installed-run
 STAMP_TEST := $(VENV)/.installed-test
 
-.PHONY: demo test lint bench clean
+.PHONY: demo paper test lint bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -20,6 +20,9 @@ $(STAMP_TEST): pyproject.toml | $(BIN)/python
 	touch $@ $(STAMP_RUN)
 
 demo: $(STAMP_RUN)
+	$(BIN)/dkb sim --scenario B --out out/sim-B
+
+paper: $(STAMP_RUN)
 	$(BIN)/dkb paper --d-th 1.5 --out out/paper-dth1.5
 	$(BIN)/dkb paper --d-th 1.0 --out out/paper-dth1.0
 
@@ -33,7 +36,8 @@ lint: $(STAMP_TEST)
 	$(BIN)/mypy
 
 bench: $(STAMP_RUN)
-	$(BIN)/python bench/bench_core.py
+	$(BIN)/python bench/bench_core.py --write-docs
+	$(BIN)/python bench/bench_latency.py --write-docs
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .mypy_cache .ruff_cache .hypothesis
