@@ -270,6 +270,7 @@ class Executor:
         self.link = link
         self.params = cfg.deadman_params()
         self._lock = threading.Lock()
+        self._stream_lock = threading.Lock()
         self._deadman = DeadmanState()
         self.accepted = 0
         self.dropped: dict[str, int] = dict.fromkeys(DROP_REASONS, 0)
@@ -312,14 +313,21 @@ class Executor:
                     self.accepted += 1
                 else:
                     self.dropped[verdict.value] += 1
-        if verdict is not Verdict.ACCEPT:
-            reason = "over_limit" if verdict is None else verdict.value
-            self.svc.warn.warning(f"drop:{reason}", f"set point from {msg.source} seq {msg.seq} "
-                                  f"dropped: {reason}", now)
+        if verdict is Verdict.ACCEPT:
+            self.stream(now)  # forward at once; the stream loop keeps the autopilot fed
+            return
+        reason = "over_limit" if verdict is None else verdict.value
+        self.svc.warn.warning(f"drop:{reason}", f"set point from {msg.source} seq {msg.seq} "
+                              f"dropped: {reason}", now)
 
     # -- streaming (stream loop)
 
     def stream(self, now_ns: int) -> None:
+        """Send the deadman's output now (from the stream loop, and on each accepted set point)."""
+        with self._stream_lock:
+            self._stream(now_ns)
+
+    def _stream(self, now_ns: int) -> None:
         with self._lock:
             last = self._deadman.last
         v, r, held = safe_output(tick(last, now_ns, self.params))
