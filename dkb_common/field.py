@@ -388,11 +388,17 @@ class RangeField:
         rotation: npt.ArrayLike | None = None,
         fov: tuple[float, float] | None = None,
         coverage_rad: float = DEFAULT_COVERAGE_RAD,
+        as_columns: bool = True,
     ) -> RangeField:
         """A planar scan: ray i at angle_min + i * angle_increment (ccw, in the sensor's x-y plane).
 
         `offset` and `rotation` give the sensor's mounting in the body frame; `fov` keeps only
         rays whose sensor angle lies in [fov[0], fov[1]] (the rest are not part of the field).
+        `as_columns`: a planar scan sees one slice of the world; each return is taken as an
+        edge perpendicular to the scan plane (the 2-D assumption of PX4's and ArduPilot's
+        collision prevention), so ranges and bearings are measured in the plane through the
+        body origin. A laser mounted above the centre then gives horizontal constraints, not
+        ones tilted towards the slice, and the in-plane range is never longer than the 3-D one.
         """
         where = "RangeField.from_planar_scan"
         r = np.asarray(ranges, dtype=np.float64).reshape(-1)
@@ -414,12 +420,17 @@ class RangeField:
             a0 = float(angles[keep[0]])
         angles = a0 + inc * np.arange(r.size)
         dirs = np.stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)], axis=1)
+        rot = _as_rotation(rotation, where)
+        off = _as_offset(offset, where)
+        if as_columns:
+            normal = rot[:, 2]  # the scan plane's normal in the body frame
+            off = off - float(off @ normal) * normal
         seg = Segment(
             kind="planar",
             ranges=r.copy(),
             sensor_dirs=dirs,
-            rotation=_as_rotation(rotation, where),
-            offset=_as_offset(offset, where),
+            rotation=rot,
+            offset=off,
             coverage_rad=_check_coverage(coverage_rad, where),
             angle_min_rad=a0,
             angle_increment_rad=inc,

@@ -115,6 +115,7 @@ def segment_from_wire(msg: FieldSegment, where: str = "segment") -> Segment:
                 offset=off,
                 rotation=rot,
                 coverage_rad=cov,
+                as_columns=False,  # the wire offset is already the one the segment used
             )
             return f.segments[0]
         if isinstance(msg, GridSegment):

@@ -159,3 +159,20 @@ def test_bad_loose_rays() -> None:
         RangeField(np.array([[2.0, 0.0, 0.0]]), np.array([1.0]))
     with pytest.raises(ValueError, match="ranges"):
         RangeField(np.array([[1.0, 0.0, 0.0]]), np.array([1.0, 2.0]))
+
+
+def test_laser_above_the_centre_gives_horizontal_constraints() -> None:
+    """A laser 0.1 m above the centre: the wall's nearest return is level with the vehicle."""
+    angles = np.radians(np.arange(-45.0, 45.25, 0.25))
+    r = 1.0 / np.cos(angles)
+    f = RangeField.from_planar_scan(r, angle_min=float(angles[0]),
+                                    angle_increment=math.radians(0.25), offset=[0.05, 0.0, 0.1])
+    c = f.constraints(v_max=0.5, d_sf=0.6, d_th=1.0, window_rad=math.radians(10.0))
+    assert len(c.rows) == 1
+    assert np.allclose(c.normals[0], [1.0, 0.0, 0.0], atol=1e-9)
+    assert c.lambdas[0] == pytest.approx(1.05)
+    points = RangeField.from_planar_scan(r, angle_min=float(angles[0]),
+                                         angle_increment=math.radians(0.25),
+                                         offset=[0.05, 0.0, 0.1], as_columns=False)
+    tilted = points.constraints(v_max=0.5, d_sf=0.6, d_th=1.0, window_rad=math.radians(10.0))
+    assert tilted.normals[0][2] == pytest.approx(0.1 / math.hypot(1.05, 0.1))

@@ -180,7 +180,9 @@ def test_fused_and_compensated_round_trip() -> None:
     moved = f.transformed(rot, off)
     wire = field_to_wire(moved)
     assert [w.KIND for w in wire] == ["planar", "planar"]
-    np.testing.assert_allclose(wire[0].offset_body_m, rot @ np.array([0.05, 0, 0.1]) + off)
+    # the laser's offset out of its scan plane is dropped: its returns are columns (as_columns)
+    o, n = np.array([0.05, 0.0, 0.1]), _mount()[:, 2]
+    np.testing.assert_allclose(wire[0].offset_body_m, rot @ (o - (o @ n) * n) + off)
     back = _via_message(moved)
     _assert_same(moved, back)
     # flying forward brought the wall ahead closer and the obstacle behind farther
@@ -261,9 +263,10 @@ def test_field_from_scan() -> None:
     f = field_from_scan(_scan([1.0, 5.0, float("nan")]))
     seg = f.segments[0]
     assert seg.kind == "planar" and seg.angle_increment_rad == pytest.approx(0.1)
-    np.testing.assert_allclose(seg.offset, [0.05, 0.0, 0.1])
+    np.testing.assert_allclose(seg.offset, [0.05, 0.0, 0.0])  # in the scan plane (as_columns)
     assert seg.ranges[1] == np.inf and np.isnan(seg.ranges[2])
-    assert f.lambdas[0] == pytest.approx(math.hypot(1.0 + 0.05 * math.cos(0.1), 0.1), abs=1e-2)
+    d = np.array([math.cos(seg.angle_min_rad), math.sin(seg.angle_min_rad), 0.0])
+    assert f.lambdas[0] == pytest.approx(float(np.linalg.norm([0.05, 0.0, 0.0] + 1.0 * d)))
 
 
 def test_one_ray_scan_is_single_beam() -> None:
