@@ -63,6 +63,7 @@ class FlightConfig:
     tau_s: float = 0.25
     a_max_m_s2: float = 2.0
     range_noise_m: float = 0.0
+    sonar_fov_deg: float = 60.0  # a wide ultrasonic beam (e.g. MaxBotix) behind the vehicle
     head_on_only: bool = False  # scenario A: every attempt straight at the wall
     pilot_params: Mapping[str, Any] = field(default_factory=dict)  # the pilot model's own keys
     world: str | None = None  # a world file instead of the scenario's
@@ -138,6 +139,7 @@ def service_configs(cfg: FlightConfig, ports: Mapping[str, int]) -> dict[str, di
             "flavour": cfg.flavour,
             "world": world_ref,
             "vehicle_radius_m": cfg.vehicle_radius_m,
+            "sonar_fov_deg": cfg.sonar_fov_deg,
             "tau_s": cfg.tau_s,
             "a_max_m_s2": cfg.a_max_m_s2,
         },

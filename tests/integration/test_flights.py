@@ -30,9 +30,11 @@ from services.sim_cli import report
 pytestmark = pytest.mark.integration
 
 OVERSHOOT_M = 0.1
-# five attempts at the wall, two of them oblique, in about 45 s
-ATTEMPTS = {"angles_deg": [0.0, 20.0, -25.0, 0.0, 35.0], "hover_s": 2.0, "push_s": 4.0,
+# five attempts at the wall, two of them oblique, each pushing long enough (8 s) for the
+# boundary's exponential approach to bring the vehicle to d_sf: about 65 s in all
+ATTEMPTS = {"angles_deg": [0.0, 20.0, -25.0, 0.0, 35.0], "hover_s": 2.0, "push_s": 8.0,
             "back_s": 2.5}
+D_SF_M = 0.6
 
 
 def _fly(tmp_path: Path, **kw: object) -> dict[str, object]:
@@ -52,8 +54,9 @@ def test_scenario_a_strict_attempts_at_the_wall(tmp_path: Path) -> None:
     assert rep["collisions"] == 0
     assert int(rep["pilot"].get("pilot.attempts_made", "0")) >= 5  # type: ignore[union-attr]
     assert rep["completed"] is True
-    assert rep["min_clearance_m"] >= 0.6 - OVERSHOOT_M  # type: ignore[operator]
-    assert rep["boundary_active_s"] > 5.0  # type: ignore[operator]
+    # the vehicle reaches the boundary (within 3 cm of d_sf) and does not dip below the bound
+    assert D_SF_M - OVERSHOOT_M <= rep["min_clearance_m"] <= D_SF_M + 0.03  # type: ignore[operator]
+    assert rep["boundary_active_s"] > 20.0  # type: ignore[operator]
 
 
 def test_scenario_a_paper_head_on(tmp_path: Path) -> None:
@@ -62,7 +65,7 @@ def test_scenario_a_paper_head_on(tmp_path: Path) -> None:
     print(json.dumps(rep))
     assert rep["collisions"] == 0
     assert int(rep["pilot"].get("pilot.attempts_made", "0")) >= 5  # type: ignore[union-attr]
-    assert rep["min_clearance_m"] >= 0.6 - OVERSHOOT_M  # type: ignore[operator]
+    assert D_SF_M - OVERSHOOT_M <= rep["min_clearance_m"] <= D_SF_M + 0.03  # type: ignore[operator]
 
 
 def _garbage_payloads() -> list[bytes]:
@@ -105,7 +108,8 @@ def test_scenario_b_strict_course_with_garbage_on_every_key(tmp_path: Path) -> N
     print(json.dumps(rep))
     assert rep["completed"] is True
     assert rep["collisions"] == 0
-    assert rep["min_clearance_m"] >= 0.6 - OVERSHOOT_M  # type: ignore[operator]
+    assert rep["min_clearance_m"] >= D_SF_M - OVERSHOOT_M  # type: ignore[operator]
+    assert rep["boundary_active_s"] > 1.0  # type: ignore[operator]  # pillars and crate
     assert set(statuses) == set(SERVICES), "a service stopped answering"
     invalid = {
         name: sum(c.invalid for c in st.inputs) for name, st in statuses.items() if st.inputs
