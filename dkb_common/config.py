@@ -60,17 +60,21 @@ _ENDPOINT_RE = re.compile(r"[a-z0-9-]+/\S+")
 
 @dataclass(frozen=True, kw_only=True)
 class SessionConfig:
-    """How a service opens its Zenoh session."""
+    """How a service opens its Zenoh session.
 
-    mode: Literal["peer", "client", "router"] = "peer"
+    Without `zenoh_config_file`: a peer, multicast scouting off, Zenoh's lease (10 s).
+    With it, the file's values stand except for the keys given here (None = keep the file's).
+    """
+
+    mode: Literal["peer", "client", "router"] | None = None
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
-    multicast_scouting: bool = False
-    lease_ms: int = 10_000
+    multicast_scouting: bool | None = None
+    lease_ms: int | None = None
     zenoh_config_file: str | None = None  # a Zenoh JSON5 file to start from
 
     def __post_init__(self) -> None:
-        if self.mode not in ("peer", "client", "router"):
+        if self.mode is not None and self.mode not in ("peer", "client", "router"):
             raise ValueError(f"mode: {self.mode!r} not one of peer, client, router")
         for name in ("listen", "connect"):
             for i, ep in enumerate(getattr(self, name)):
@@ -78,7 +82,7 @@ class SessionConfig:
                     raise ValueError(f"{name}[{i}]: {ep!r} is not an endpoint like tcp/HOST:PORT")
         if self.mode == "client" and not self.connect and self.zenoh_config_file is None:
             raise ValueError("connect: client mode needs at least one router endpoint")
-        if not 100 <= self.lease_ms <= 600_000:
+        if self.lease_ms is not None and not 100 <= self.lease_ms <= 600_000:
             raise ValueError(f"lease_ms: {self.lease_ms} not in [100, 600000]")
 
 

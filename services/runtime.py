@@ -75,17 +75,21 @@ def zenoh_config(cfg: SessionConfig) -> zenoh.Config:
     conf = (
         zenoh.Config.from_file(cfg.zenoh_config_file) if cfg.zenoh_config_file else zenoh.Config()
     )
-    conf.insert_json5("mode", json.dumps(cfg.mode))
+    from_file = cfg.zenoh_config_file is not None
+    if cfg.mode is not None or not from_file:
+        conf.insert_json5("mode", json.dumps(cfg.mode or "peer"))
     if cfg.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
-    elif cfg.mode == "peer" and cfg.zenoh_config_file is None:
+    elif not from_file and cfg.mode in (None, "peer"):
         # Zenoh's own default listens on every interface; without explicit endpoints a dkb
         # peer only accepts connections from this host
         conf.insert_json5("listen/endpoints", json.dumps([LOOPBACK_LISTEN]))
     if cfg.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
-    conf.insert_json5("transport/link/tx/lease", json.dumps(cfg.lease_ms))
+    if cfg.multicast_scouting is not None or not from_file:
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(cfg.multicast_scouting)))
+    if cfg.lease_ms is not None:
+        conf.insert_json5("transport/link/tx/lease", json.dumps(cfg.lease_ms))
     return conf
 
 

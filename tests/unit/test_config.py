@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -80,7 +81,7 @@ def test_load_good_file(tmp_path: Path) -> None:
     assert cfg.session == SessionConfig(
         mode="client", connect=("tcp/127.0.0.1:7447",), lease_ms=2000
     )
-    assert cfg.session.multicast_scouting is False
+    assert cfg.session.multicast_scouting is None  # unset: off unless a Zenoh file says so
     assert cfg.rate_hz == 50.0 and isinstance(cfg.rate_hz, float)
     assert cfg.sensors == ("laser0", "sonar0")
     assert cfg.policy == "free" and cfg.cap_m_s is None and cfg.count == 3
@@ -90,15 +91,34 @@ def test_load_good_file(tmp_path: Path) -> None:
 
 
 def test_session_defaults() -> None:
-    """Peer mode, no endpoints, multicast scouting off, Zenoh's default lease."""
+    """Unset keys: a peer listening on loopback, multicast scouting off, Zenoh's lease."""
+    from services.runtime import LOOPBACK_LISTEN, zenoh_config
+
     s = SessionConfig()
     assert (s.mode, s.listen, s.connect, s.multicast_scouting, s.lease_ms) == (
-        "peer",
-        (),
-        (),
-        False,
-        10_000,
+        None, (), (), None, None,
     )
+    conf = zenoh_config(s)
+    assert json.loads(conf.get_json("mode")) == "peer"
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("listen/endpoints")) == [LOOPBACK_LISTEN]
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == 10_000
+
+
+def test_session_keeps_the_zenoh_file_values(tmp_path: Path) -> None:
+    """With a JSON5 file, only the keys set in [session] override it."""
+    from services.runtime import zenoh_config
+
+    f = tmp_path / "z.json5"
+    f.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7447"] },'
+                 ' scouting: { multicast: { enabled: false } },'
+                 ' transport: { link: { tx: { lease: 2000 } } } }')
+    conf = zenoh_config(SessionConfig(zenoh_config_file=str(f)))
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == 2000
+    conf = zenoh_config(SessionConfig(zenoh_config_file=str(f), lease_ms=1500, mode="peer"))
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == 1500
+    assert json.loads(conf.get_json("mode")) == "peer"
 
 
 @pytest.mark.parametrize(
