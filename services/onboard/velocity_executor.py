@@ -66,8 +66,12 @@ class SonarConfig:
     mavlink_id: int = 0  # DISTANCE_SENSOR.id
     orientation: int | None = None  # MAV_SENSOR_ORIENTATION to match; None: any
     mount_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # body FLU
+    # half the beam width; None: from DISTANCE_SENSOR.horizontal_fov (many autopilots send 0)
+    coverage_rad: float | None = None
 
     def __post_init__(self) -> None:
+        if self.coverage_rad is not None and not (0.0 < self.coverage_rad < math.pi / 2):
+            raise ValueError(f"coverage_rad: {self.coverage_rad} not in (0, pi/2)")
         if not (0 < len(self.sensor_id) <= 64 and all(
                 c.isalnum() or c in "_.-" for c in self.sensor_id)):
             raise ValueError(f"sensor_id: {self.sensor_id!r} is not a valid key chunk")
@@ -190,6 +194,10 @@ def sonar_scan(
     azimuth, rotation = geometry
     r = sample.range_m
     hfov = min(max(sample.horizontal_fov_rad, 0.0), 2.0 * math.pi)
+    if sonar.coverage_rad is not None:
+        hfov = 2.0 * sonar.coverage_rad
+    if not 0.0 < hfov / 2.0 < math.pi / 2:
+        return None  # no usable beam width: configure coverage_rad
     return RangeScan(
         source=source,
         seq=seq,

@@ -310,7 +310,7 @@ def test_parameters_agree_across_hosts() -> None:
     assert js.k2 * bd.dkb.v_max_m_s < min(js.device.workspace_m)
     assert (bd.dkb.v_max_m_s, bd.dkb.d_sf_m, bd.dkb.d_th_m) == (0.5, 0.8, 1.5)
     assert (bd.dkb.mode, bd.dkb.unobserved) == ("strict", "blocked")
-    assert ex.arm is False and ex.engage_mode is True
+    assert ex.arm is False and ex.engage_mode is False  # the pilot selects the mode
     assert len(ex.sonar) == 1 and ex.sonar[0].orientation == 4  # ROTATION_YAW_180: backwards
     assert [lz.target for lz in sp.laser] == ["192.168.0.10:10940"]
     assert {lz.sensor_id for lz in sp.laser}.isdisjoint(s.sensor_id for s in ex.sonar)
