@@ -16,15 +16,14 @@ import math
 import platform
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
+from docs_block import DOCS, write_block
 
 from dkb_common import DKBParams, RangeField, command_velocity, servo_reference
 
 FloatArray = npt.NDArray[np.float64]
-DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks.md"
 PARAMS = DKBParams(k1=0.05, k2=0.1, v_max=0.5, d_sf=0.6, d_th=1.0)
 
 
@@ -158,30 +157,19 @@ def corridor_scan_ranges_build(repeats: int) -> dict[str, float]:
 
 
 def write_docs(results: dict[str, object]) -> None:
-    begin, end = "<!-- bench_core:begin -->", "<!-- bench_core:end -->"
-    block = "\n".join(
-        [
-            begin,
-            f"Measured by `python bench/bench_core.py --write-docs` on {results['machine']}:",
-            "",
-            "| figure | value | target |",
-            "|---|---|---|",
-            f"| joystick tick p50 (strict, 1081 rays, {results['tick_constraints']} constraints)"
-            f" | {results['tick_p50_us']} us | |",
-            f"| joystick tick p99 | {results['tick_p99_us']} us | <= 50 us |",
-            f"| 28,800-ray field built and prepared (median) | {results['field_build_ms_28800']} ms"
-            " | <= 2 ms |",
-            f"| 1081-ray scan built and prepared (median) | {results['field_build_ms_1081']} ms"
-            " | |",
-            end,
-        ]
-    )
-    text = DOCS.read_text() if DOCS.exists() else "# Benchmarks\n\n"
-    if begin in text and end in text:
-        text = text[: text.index(begin)] + block + text[text.index(end) + len(end) :]
-    else:
-        text = text.rstrip("\n") + "\n\n## DKB core\n\n" + block + "\n"
-    DOCS.write_text(text)
+    write_block("bench_core", "DKB core", [
+        f"Measured by `python bench/bench_core.py --write-docs` on {results['machine']}:",
+        "",
+        "| figure | value | target |",
+        "|---|---|---|",
+        f"| joystick tick p50 (strict, 1081 rays, {results['tick_constraints']} constraints)"
+        f" | {results['tick_p50_us']} us | |",
+        f"| joystick tick p99 | {results['tick_p99_us']} us | <= 50 us |",
+        f"| 28,800-ray field built and prepared (median) | {results['field_build_ms_28800']} ms"
+        " | <= 2 ms |",
+        f"| 1081-ray scan built and prepared (median) | {results['field_build_ms_1081']} ms"
+        " | |",
+    ])
 
 
 def main() -> int:

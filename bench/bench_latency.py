@@ -33,6 +33,7 @@ import numpy as np
 import zenoh
 
 os.environ.setdefault("MAVLINK20", "1")
+from docs_block import DOCS, write_block
 from pymavlink import mavutil
 
 from dkb_common.field import RangeField
@@ -51,7 +52,6 @@ from dkb_common.topology import key
 from services.launch import Launcher, free_port, router_config, wait_alive
 from services.sim.scip_server import ScipServer
 
-DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks.md"
 FLEET, VEHICLE = "bench", "v1"
 DEVICE_OUT = struct.Struct("<4sIq3d3d")  # device -> host
 DEVICE_IN = struct.Struct("<4sIq3d")  # host -> device
@@ -309,9 +309,7 @@ def bench_laser_to_boundary(session: zenoh.Session, router_port: int, workdir: P
 
 
 def write_docs(res: dict[str, Any]) -> None:
-    begin, end = "<!-- bench_latency:begin -->", "<!-- bench_latency:end -->"
-    rows = [
-        begin,
+    write_block("bench_latency", "Latency across the services", [
         f"Measured by `python bench/bench_latency.py --write-docs` on {res['machine']}, "
         "every service a separate process on loopback through one Zenoh router:",
         "",
@@ -326,15 +324,7 @@ def write_docs(res: dict[str, Any]) -> None:
         "",
         f"Samples: {res['zenoh_samples']} round trips, {res['force_samples']} force steps, "
         f"{res['laser_samples']} boundaries.",
-        end,
-    ]
-    block = "\n".join(rows)
-    text = DOCS.read_text() if DOCS.exists() else "# Benchmarks\n"
-    if begin in text and end in text:
-        text = text[: text.index(begin)] + block + text[text.index(end) + len(end):]
-    else:
-        text = text.rstrip("\n") + "\n\n## Latency across the services\n\n" + block + "\n"
-    DOCS.write_text(text)
+    ])
 
 
 def main() -> int:
