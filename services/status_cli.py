@@ -26,6 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
+SETTLE_S = 1.0
+
+
 def _status_dict(st: ServiceStatus) -> dict[str, Any]:
     return {
         "uptime_s": round(st.uptime_s, 1),
@@ -42,19 +45,28 @@ def _status_dict(st: ServiceStatus) -> dict[str, Any]:
 
 def collect(session: zenoh.Session, fleet: str, vehicle: str, timeout_s: float) -> dict[str, Any]:
     """Live services (liveliness tokens) and each one's status reply."""
-    alive: list[str] = []
+    alive: set[str] = set()
     deadline = time.monotonic() + timeout_s
-    # a new session needs a moment to connect: ask again until someone answers
-    while not alive and time.monotonic() < deadline:
+    first_answer: float | None = None
+    # a new session learns the others' tokens over a moment: ask again until the answer has
+    # stopped growing for SETTLE_S
+    while time.monotonic() < deadline:
+        before = len(alive)
         for reply in session.liveliness().get(
             key_pattern("svc", fleet, vehicle, service="*"), timeout=0.5
         ):
             if reply.ok is not None:
-                alive.append(parse_key(str(reply.ok.key_expr)).parts.get("service", "?"))
-        if not alive:
-            time.sleep(0.1)
+                alive.add(parse_key(str(reply.ok.key_expr)).parts.get("service", "?"))
+        now = time.monotonic()
+        if alive and first_answer is None:
+            first_answer = now
+        if len(alive) > before:
+            first_answer = now
+        if first_answer is not None and now - first_answer >= SETTLE_S:
+            break
+        time.sleep(0.2)
     out: dict[str, Any] = {}
-    for name in sorted(set(alive)):
+    for name in sorted(alive):
         entry: dict[str, Any] = {"alive": True}
         for reply in session.get(key("status", fleet, vehicle, service=name), timeout=timeout_s):
             if reply.ok is None:

@@ -162,7 +162,8 @@ def test_dkb_status_lists_the_running_services(tmp_path: Path) -> None:
         probe_cfg["session"] = {k: v for k, v in probe_cfg["session"].items() if k != "listen"}
         probe = flight.launcher.write_config("probe", probe_cfg)
         out = subprocess.run(
-            [sys.executable, "-m", "services.cli", "status", "--config", str(probe), "--json"],
+            [sys.executable, "-m", "services.cli", "status", "--config", str(probe), "--json",
+             "--timeout", "5"],
             capture_output=True, text=True, timeout=60, check=True,
         )
     listed = json.loads(out.stdout)["services"]
