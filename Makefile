@@ -23,8 +23,8 @@ demo: $(STAMP_RUN)
 	$(BIN)/dkb sim --scenario B --out out/sim-B
 
 paper: $(STAMP_RUN)
-	$(BIN)/dkb paper --d-th 1.5 --out out/paper-dth1.5
-	$(BIN)/dkb paper --d-th 1.0 --out out/paper-dth1.0
+	$(BIN)/dkb paper --d-th 1.5
+	$(BIN)/dkb paper --d-th 1.0
 
 test: $(STAMP_TEST)
 	$(BIN)/ruff check .

@@ -1,7 +1,8 @@
 """Hokuyo SCIP 2.0: checksums, value codecs, reply framing, sensor parameters, emulator.
 
 Pure code: no sockets, no threads; time is an argument (`now_ns`). The byte formats follow
-the fact sheet in shared/refs/scip2.md (section numbers below refer to it).
+Hokuyo's "Communication Protocol Specification For SCIP2.0 Standard" (C-42-03320B) and the
+UST-series specification (C-42-04076); docs/scip.md lists what is implemented.
 """
 
 from __future__ import annotations

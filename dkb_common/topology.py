@@ -135,7 +135,7 @@ TOPICS: dict[str, Topic] = {t.name: t for t in (
        True, "one range sensor's scan (onboard sensor_publisher)"),
     _t("state", "state", VehicleState, P, 50.0, Priority.INTERACTIVE_HIGH, DROP, True, BE,
        True, "vehicle state from the autopilot (velocity_executor)"),
-    _t("cmd/velocity", "cmd/velocity", VelocitySetpoint, P, 100.0, Priority.REAL_TIME, DROP,
+    _t("cmd/velocity", "cmd/velocity", VelocitySetpoint, P, 50.0, Priority.REAL_TIME, DROP,
        True, BE, True, "velocity set point to the vehicle (joystick service)"),
     _t("boundary", "boundary", Boundary, P, 35.0, Priority.INTERACTIVE_HIGH, DROP, True, BE,
        True, "the dynamic kinesthetic boundary's range field (boundary service)"),

@@ -81,6 +81,8 @@ class FlightConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: must be finite and > 0, got {v!r}")
+        if self.head_on_only and self.scenario != "A":
+            raise ValueError("head_on_only: only scenario A has attempts at a wall")
         if self.vehicle_radius_m >= self.d_sf_m:
             raise ValueError("vehicle_radius_m: d_sf_m must include the vehicle radius")
 
@@ -178,7 +180,10 @@ def service_configs(cfg: FlightConfig, ports: Mapping[str, int]) -> dict[str, di
             **base("joystick"),
             "k1": cfg.k1,
             "k2": cfg.k2,
-            "device": {"kind": "udp", "host": "127.0.0.1", "port": ports["haptic"]},
+            # the simulated device shares two cores with six other processes: allow it
+            # longer gaps than a real 1 kHz USB device before failing safe
+            "device": {"kind": "udp", "host": "127.0.0.1", "port": ports["haptic"],
+                       "stale_ms": 100.0},
         },
         "haptic_sim": {
             **base("haptic_sim"),

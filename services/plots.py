@@ -55,7 +55,7 @@ def plot_paper_sim(result: PaperSimResult, path: Path) -> None:
 
 def plot_flight(s: Series, cfg: FlightConfig, path: Path) -> None:
     """Fig. 12/13 style: pilot input, set point and velocity per axis; clearance vs d_sf; map."""
-    axes_idx = (0,) if cfg.scenario == "A" else (0, 1)
+    axes_idx = (0, 1)  # forward and sideways; the vehicle flies level
     names = "xyz"
     fig = plt.figure(figsize=(12.0, 2.3 * (len(axes_idx) + 1) + 0.6))
     grid = fig.add_gridspec(len(axes_idx) + 1, 2, width_ratios=(2.2, 1.0))
@@ -76,7 +76,7 @@ def plot_flight(s: Series, cfg: FlightConfig, path: Path) -> None:
     ax_c.axhline(cfg.vehicle_radius_m, color="r", lw=0.8, ls=":",
                  label=f"vehicle radius {cfg.vehicle_radius_m} m")
     ax_c.set_ylim(0.0, max(2.5, cfg.d_sf_m + cfg.d_th_m))
-    ax_c.set_xlabel("time (s)")
+    ax_c.set_xlabel("time (s) since every service was up")
     ax_c.set_ylabel("clearance (m)")
     ax_c.grid(True, alpha=0.3)
     ax_c.legend(loc="upper right", fontsize=7, ncol=3)

@@ -88,7 +88,7 @@ def resolve(name: str) -> ServiceEntry:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("service", help="service to run (e.g. echo)")
+    parser.add_argument("service", help="one of: " + ", ".join(known_services()))
     parser.add_argument("--config", required=True, metavar="FILE", help="TOML config file")
     parser.add_argument(
         "--set",

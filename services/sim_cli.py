@@ -36,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--flavour", choices=("ardupilot", "px4"), default="ardupilot",
                         help="autopilot the vehicle simulator emulates (default ardupilot)")
     parser.add_argument("--head-on", action="store_true",
-                        help="scenario A: every attempt straight at the wall")
+                        help="scenario A only: every attempt straight at the wall")
     parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
     parser.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING"])
 
@@ -46,6 +46,8 @@ def report(result: FlightResult) -> dict[str, Any]:
     cfg = result.config
     messages, bad = decode_entries(read_record(result.record_path))
     s = series(messages, t0_ns=result.t0_ns, k1=cfg.k1)
+    joystick = result.statuses.get("joystick")
+    episodes = joystick.notes.get("fail_safe_episodes", "") if joystick else ""
     out: dict[str, Any] = {
         "scenario": cfg.scenario,
         "mode": cfg.mode,
@@ -54,6 +56,9 @@ def report(result: FlightResult) -> dict[str, Any]:
         **summarize(s, d_sf_m=cfg.d_sf_m, vehicle_radius_m=cfg.vehicle_radius_m),
         "duration_s": round((result.t1_ns - result.t0_ns) / 1e9, 2),
         "completed": result.completed,
+        # times the joystick held the vehicle (no fresh boundary, state or device; includes
+        # the start, before the first boundary): services/joystick.log says why
+        "fail_safe_episodes": int(episodes) if episodes.isdigit() else None,
         "interrupted": result.interrupted,
         "pilot": result.pilot_notes,
         "messages_recorded": result.entries,
@@ -93,11 +98,15 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(rep))
     else:
+        if result.interrupted:
+            print("  interrupted        (Ctrl-C): the services were stopped, the record kept")
         print(f"  completed          {rep['completed']} in {rep['duration_s']} s")
         print(f"  collisions         {rep['collisions']}")
         print(f"  min clearance      {rep['min_clearance_m']} m (d_sf {cfg.d_sf_m} m, "
               f"vehicle radius {cfg.vehicle_radius_m} m)")
         print(f"  boundary active    {rep['boundary_active_s']} s")
         print(f"  set points         {rep['setpoints']} at {rep['setpoint_rate_hz']} Hz")
+        print(f"  fail-safe holds    {rep['fail_safe_episodes']} (the first: waiting for the "
+              "first boundary; see services/joystick.log)")
         print(f"  wrote {png}, {out_dir / 'report.json'} and {result.record_path}")
     return 130 if result.interrupted else 0

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
+import zenoh
 
 from dkb_common.autopilot import VELOCITY_MODE, Flavour
 from dkb_common.config import ServiceConfig, register_service
@@ -409,7 +410,14 @@ class Executor:
             self.svc.warn.warning("sonar", f"DISTANCE_SENSOR {sample.sensor_id}: orientation "
                                   f"{sample.orientation} unsupported", sample.recv_ns)
             return
-        out.put(scan)
+        if self.svc.stop_event.is_set():
+            return  # shutting down: the publishers are going away
+        try:
+            out.put(scan)
+        except zenoh.ZError:
+            if not self.svc.stop_event.is_set():
+                raise
+            return
         self.scans_published += 1
 
     # -- mode and arming (engage loop)
