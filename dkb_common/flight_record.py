@@ -92,7 +92,10 @@ def _stack(rows: list[Any], width: int) -> FloatArray:
 
 
 def series(messages: Iterable[tuple[int, str, Record]], *, t0_ns: int, k1: float) -> Series:
-    """Split a decoded record into the series the report and the plots use."""
+    """Split a decoded record into the series the report and the plots use.
+
+    t = 0 is `t0_ns`, when every service was up; messages from before are left out.
+    """
     tt, pos, clr, col = [], [], [], []
     ct, sp, act = [], [], []
     ht, pin = [], []
@@ -115,8 +118,11 @@ def series(messages: Iterable[tuple[int, str, Record]], *, t0_ns: int, k1: float
             vel.append(m.velocity_body_m_s)
 
     def order(t: list[float], *cols: Any) -> tuple[FloatArray, ...]:
-        idx = np.argsort(np.array(t, dtype=np.float64), kind="stable")
-        return (np.array(t, dtype=np.float64)[idx], *(np.asarray(c)[idx] for c in cols))
+        """Sorted by time, from the flight start on (start-up data comes before t = 0)."""
+        ta = np.array(t, dtype=np.float64)
+        idx = np.argsort(ta, kind="stable")
+        idx = idx[ta[idx] >= 0.0]
+        return (ta[idx], *(np.asarray(c)[idx] for c in cols))
 
     truth_t, pos_a, clr_a, col_a = order(tt, _stack(pos, 3), clr, col)
     cmd_t, sp_a, act_a = order(ct, _stack(sp, 3), act)
