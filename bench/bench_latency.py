@@ -168,23 +168,26 @@ def bench_force_to_mavlink(session: zenoh.Session, router_port: int, workdir: Pa
             next_t += 1_000_000
             time.sleep(max(0.0, (next_t - time.monotonic_ns()) / 1e9))
 
-    def autopilot() -> None:
-        last_hb = 0
+    def autopilot() -> None:  # HEARTBEAT at 2 Hz, telemetry at 50 Hz like a flight controller
+        last_hb = last_tel = 0
         while not stop.is_set():
-            m = fc.recv_match(blocking=True, timeout=0.01)
+            m = fc.recv_match(blocking=True, timeout=0.005)
             now = time.monotonic_ns()
-            if now - last_hb > 200_000_000 and fc.address is not None:
-                try:
+            try:
+                if now - last_hb > 500_000_000 and fc.address is not None:
                     fc.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_QUADROTOR,
                                           mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
                                           mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
                                           | mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED, 4,
                                           mavutil.mavlink.MAV_STATE_ACTIVE)
-                    fc.mav.local_position_ned_send(now // 1_000_000 % 2**32, 0, 0, -1, 0, 0, 0)
-                    fc.mav.attitude_send(now // 1_000_000 % 2**32, 0, 0, 0, 0, 0, 0)
                     last_hb = now
-                except OSError:
-                    pass
+                if now - last_tel > 20_000_000 and fc.address is not None:
+                    boot_ms = now // 1_000_000 % 2**32
+                    fc.mav.local_position_ned_send(boot_ms, 0, 0, -1, 0, 0, 0)
+                    fc.mav.attitude_send(boot_ms, 0, 0, 0, 0, 0, 0)
+                    last_tel = now
+            except OSError:
+                pass
             if m is not None and m.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
                 arrivals.append((now, float(m.vx)))
             elif m is not None and m.get_type() == "COMMAND_LONG":
