@@ -5,31 +5,21 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
 import sys
 from pathlib import Path
 
 from dkb_common.paper_sim import PaperSimConfig, PaperSimResult, run_paper_sim
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"must be finite and > 0, got {text!r}")
-    return value
+from services.argtypes import positive_float
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--d-th", type=_positive_float, required=True, metavar="D",
+    parser.add_argument("--d-th", type=positive_float, required=True, metavar="D",
                         help="threshold distance d_th in metres (Fig. 6: 1.5, Fig. 7: 1.0)")
     parser.add_argument("--mode", choices=("paper", "strict"), default="paper",
                         help="boundary formulation (default: paper, eq. 5-7 verbatim)")
-    parser.add_argument("--duration", type=_positive_float, default=30.0, metavar="S",
+    parser.add_argument("--duration", type=positive_float, default=30.0, metavar="S",
                         help="simulated time in seconds (default 30)")
-    parser.add_argument("--dt", type=_positive_float, default=0.005, metavar="S",
+    parser.add_argument("--dt", type=positive_float, default=0.005, metavar="S",
                         help="integration step in seconds (default 0.005)")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help="directory for the PNG and CSV (default out/paper-dth<D>)")

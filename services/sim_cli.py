@@ -5,23 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import sys
 from pathlib import Path
 from typing import Any
 
 from dkb_common.flight_record import decode_entries, read_record, series, summarize
+from services.argtypes import positive_float
 from services.flight import Flight, FlightConfig, FlightResult
-
-
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(v) or v <= 0:
-        raise argparse.ArgumentTypeError(f"must be finite and > 0, got {text!r}")
-    return v
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -29,7 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="A: repeated attempts at a wall; B: course through a room (default)")
     parser.add_argument("--mode", choices=("strict", "paper"), default="strict",
                         help="boundary formulation (default strict)")
-    parser.add_argument("--duration", type=_positive, default=None, metavar="S",
+    parser.add_argument("--duration", type=positive_float, default=None, metavar="S",
                         help="fly for S seconds (default: until the pilot is done)")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help="directory for record, report and plots (default out/sim-<scenario>)")

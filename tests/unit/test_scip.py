@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import math
 from collections.abc import Callable
 
@@ -458,8 +457,11 @@ def test_device_rejects_wrong_scan_source() -> None:
 @given(st.binary(max_size=400))
 def test_parse_reply_random_bytes(data: bytes) -> None:
     """Random bytes into parse_reply raise nothing but ScipError."""
-    with contextlib.suppress(ScipError):
-        parse_reply(data)
+    try:
+        r = parse_reply(data)
+    except ScipError:
+        return
+    assert isinstance(r.echo, str) and len(r.status) in (1, 2)
 
 
 @settings(max_examples=300, deadline=None)
@@ -471,10 +473,13 @@ def test_parse_reply_mutated_frames(frame: bytes, edits: list[tuple[int, int]], 
     b = bytearray(frame)
     for i, v in edits:
         b[i % len(b)] = v
-    with contextlib.suppress(ScipError):
+    try:
         r = parse_reply(bytes(b[: max(cut, len(b) - cut)]))
         if r.echo.startswith("GD"):
-            decode_array(r.data_block(1), 3)
+            values = decode_array(r.data_block(1), 3)
+            assert values.dtype.kind == "i" and (values >= 0).all()
+    except ScipError:
+        pass
 
 
 @settings(max_examples=300, deadline=None)
@@ -497,5 +502,5 @@ def test_device_feed_random_bytes(chunks: list[bytes], t0: int) -> None:
     for c in chunks:
         out += d.feed(c, now) + d.poll(now)
         now += 7 * MS
-    for f in frames(out):
-        parse_reply(f)  # every reply the emulator sends is well formed
+    replies = [parse_reply(f) for f in frames(out)]  # every reply is well formed
+    assert all(len(r.status) in (1, 2) for r in replies)
