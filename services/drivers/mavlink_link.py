@@ -103,7 +103,7 @@ class AttitudeSample:
 
 @dataclass(frozen=True, kw_only=True)
 class DistanceSample:
-    """DISTANCE_SENSOR in metres; orientation is MAV_SENSOR_ORIENTATION (12 = backwards)."""
+    """DISTANCE_SENSOR in metres; orientation is MAV_SENSOR_ORIENTATION (4 = backwards)."""
 
     recv_ns: int
     time_boot_ms: int
