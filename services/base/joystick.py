@@ -36,7 +36,7 @@ from dkb_common.field_wire import field_from_wire, params_from_wire
 from dkb_common.haptic_model import in_contact
 from dkb_common.messages import Boundary, HapticState, VehicleState, VelocitySetpoint
 from dkb_common.params import DKBParams
-from services.base.boundary_service import VehicleClock
+from services.base.boundary_service import STARTUP_SYNCS, VehicleClock
 from services.drivers.haptic import HapticDevice, HapticSample, UdpHapticDevice
 from services.runtime import Service
 
@@ -201,8 +201,8 @@ class JoystickNode:
         sample: HapticSample | None,
     ) -> str:
         est = self.clock.estimate
-        if est is None:
-            return "vehicle clock not synced"
+        if est is None or self.clock.syncs < STARTUP_SYNCS:
+            return "vehicle clock not synced"  # one exchange at start-up may be far off
         if cur is None:
             return "no boundary"
         if (now - cur.rx_ns) / 1e6 > BOUNDARY_STALE_MS:
