@@ -150,7 +150,7 @@ def test_killing_the_base_station_makes_the_vehicle_hold(tmp_path: Path) -> None
     hold_ms = (held_at[0] - killed_at[0]) / 1e6
     print(f"base station killed -> vehicle commanded to zero velocity after {hold_ms:.0f} ms")
     assert st is not None
-    assert hold_ms < 1000.0
+    assert 150.0 < hold_ms < 500.0  # the executor's 200 ms watchdog, one 20 ms stream period
 
 
 def test_dkb_status_lists_the_running_services(tmp_path: Path) -> None:
