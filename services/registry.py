@@ -49,5 +49,6 @@ SERVICES: dict[str, ServiceEntry] = {
         _e("haptic_sim", "services.sim.haptic_sim", "HapticSimConfig", "run_haptic_sim"),
         _e("link_sim", "services.sim.link_sim", "LinkSimConfig", "run_link_sim"),
         _e("echo", "services.echo", "EchoConfig", "run_echo"),
+        _e("zenoh_router", "services.zenoh_router", "ZenohRouterConfig", "run_zenoh_router"),
     )
 }

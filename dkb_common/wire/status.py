@@ -90,6 +90,17 @@ class EchoStats(ServiceStats):
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
+class ZenohRouterStats(ServiceStats):
+    """zenoh_router: its Zenoh id, and how many routers and peers its session is linked to."""
+
+    KIND: ClassVar[str] = "zenoh_router"
+
+    zid: str = field(metadata=spec(Str()))
+    routers: int = field(metadata=spec(_COUNT))
+    peers: int = field(metadata=spec(_COUNT))
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
 class HapticSimStats(ServiceStats):
     """haptic_sim: how far the pilot has got, the UDP device endpoint and the measured force."""
 
@@ -329,6 +340,7 @@ STATS_TYPES: tuple[type[ServiceStats], ...] = (
     VehicleSimStats,
     HapticSimStats,
     LinkSimStats,
+    ZenohRouterStats,
 )
 
 

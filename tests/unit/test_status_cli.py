@@ -29,6 +29,7 @@ from dkb_common.wire.status import (
     ServiceStats,
     ServiceStatus,
     VehicleSimStats,
+    ZenohRouterStats,
 )
 from services.status_cli import (
     Answer,
@@ -61,6 +62,7 @@ LINK_DIR = LinkDirectionStats(
 )
 RECORDS: dict[str, ServiceStats] = {
     "echo": EchoStats(last_state_seq=None),
+    "zenoh_router": ZenohRouterStats(zid="a5641acd2951018099d3164234f67a67", routers=1, peers=0),
     "link_sim": LinkSimStats(
         profile="wifi-edge", transport="udp", listen="127.0.0.1:7448", target="127.0.0.1:7447",
         elapsed_s=21.50731, outage_s=1.5, connections=1, connect_failures=0, uplink=LINK_DIR,
