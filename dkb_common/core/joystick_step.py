@@ -186,6 +186,14 @@ class StepOutput:
     fail: FailReason | None  # None: flying
 
 
+def fail_safe_text(out: StepOutput | None) -> str:
+    """What a set point says of the hold: the reason, "" while flying, "starting" before the
+    first tick."""
+    if out is None:
+        return FailReason.STARTING.value
+    return "" if out.fail is None else out.fail.value
+
+
 def step(inp: StepInput, params: StepParams) -> StepOutput:
     """One tick: force and vehicle velocity -> v_ref and xi_ref, or zero when failing safe."""
     reason = fail_reason(inp, params)

@@ -85,6 +85,7 @@ def vehicle_state(
     link_ok: bool,
     source: str,
     seq: int,
+    holding: bool = False,
 ) -> VehicleState:
     """VehicleState from the link's latest samples, stamped when LOCAL_POSITION_NED arrived."""
     v = lp.velocity_nwu_m_s
@@ -101,4 +102,5 @@ def vehicle_state(
         armed=False if info is None else info.armed,
         mode=mode[:32],
         link_ok=link_ok,
+        holding=holding,
     )

@@ -102,6 +102,8 @@ class VehicleState(Record):
     armed: bool = field(metadata=_spec(Bool()))
     mode: str = field(metadata=_spec(Str(max_len=32)))
     link_ok: bool = field(metadata=_spec(Bool()))
+    # the executor commands zero velocity: no fresh set point (its watchdog)
+    holding: bool = field(default=False, metadata=_spec(Bool()))
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -119,6 +121,8 @@ class VelocitySetpoint(Record):
     # stamp of the Boundary used (0 if none)
     boundary_stamp_ns: int = field(metadata=_spec(_STAMP))
     input_stamps: tuple[tuple[str, int], ...] = field(metadata=_spec(StampList()))
+    # why the joystick holds the vehicle (a zero set point), "" when it flies
+    fail_safe: str = field(default="", metadata=_spec(Str(max_len=64)))
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)

@@ -40,6 +40,7 @@ from dkb_common.core.joystick_step import (
     StepOutput,
     StepParams,
     fail_safe_line,
+    fail_safe_text,
     in_contact,
     note_reason,
     prepare_boundary,
@@ -260,6 +261,7 @@ class JoystickNode:
             yaw_rate_rad_s=0.0,
             boundary_active=t.out is not None and t.out.active,
             boundary_stamp_ns=b_stamp,
+            fail_safe=fail_safe_text(t.out),
             input_stamps=tuple(stamps),
         )
         self.cmd_out.put(msg)

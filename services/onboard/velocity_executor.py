@@ -17,7 +17,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Protocol, TypeVar
 
@@ -243,9 +243,10 @@ class StateReporter:
 
     def __init__(
         self, cfg: VelocityExecutorConfig, link: AutopilotLink, out: Sink[VehicleState],
-        source: str, rep: Reporting,
+        source: str, rep: Reporting, holding: Callable[[], bool] = lambda: False,
     ) -> None:
         self._timeout_ms = cfg.link_timeout_ms
+        self._holding = holding
         self._url = cfg.mavlink_url
         self._link = link
         self._out = out
@@ -262,7 +263,8 @@ class StateReporter:
             log("MAVLink link %s (%s)", self.state.link.value, self._url)
         if due and lp is not None and att is not None:
             self._out.put(vehicle_state(lp, att, info, link_ok=self.state.link_ok,
-                                        source=self._source, seq=self._out.next_seq()))
+                                        source=self._source, seq=self._out.next_seq(),
+                                        holding=self._holding()))
 
 
 class SonarRelay:
@@ -367,7 +369,8 @@ class VelocityExecutor:
         self._clock = clock
         self.intake = SetpointIntake(cfg, rep)
         self.velocity = VelocityStream(cfg, self.intake, link, rep)
-        self.state = StateReporter(cfg, link, state_out, source, rep)
+        self.state = StateReporter(cfg, link, state_out, source, rep,
+                                   holding=lambda: self.velocity.holding)
         self.sonar = SonarRelay(cfg.sonar, scan_outs, source, rep)
         self.engager = Engager(cfg, link, self.velocity, rep)
         link.add_listener(self.sonar.on_sample)

@@ -20,6 +20,7 @@ from dkb_common.core.joystick_step import (
     StepParams,
     fail_reason,
     fail_safe_line,
+    fail_safe_text,
     in_contact,
     note_reason,
     prepare_boundary,
@@ -118,6 +119,13 @@ def test_step(changes: dict[str, Any], v_ref_x: float, xi_ref_x: float, active: 
     v = i.velocity_body_m_s if i.velocity_body_m_s is not None else np.zeros(3)
     np.testing.assert_allclose(out.xi_free_m, K2 * v)
     assert out.active is active
+
+
+def test_fail_safe_text_names_the_hold_of_a_set_point() -> None:
+    """A set point says "starting" before the first tick, the reason in a hold, "" flying."""
+    assert fail_safe_text(None) == "starting"
+    assert fail_safe_text(step(inp(clock_syncs=0), P)) == "vehicle clock not synced"
+    assert fail_safe_text(step(inp(), P)) == ""
 
 
 def test_the_xi_reference_sits_on_the_boundary_when_the_vehicle_is_too_fast() -> None:
