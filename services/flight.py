@@ -4,8 +4,15 @@
     laser_sim (SCIP 2.0 over TCP)             <- sensor_publisher (onboard)
     boundary, joystick (base station)         <- haptic_sim (UDP device + pilot model)
 
-The flight process runs a Zenoh router on loopback that every service connects to, records
-every message on the vehicle's keys, and ends every process it started, also on Ctrl-C.
+Without a link, the flight process runs a Zenoh router on loopback that every service connects
+to. With one (`link`), each side has its own router (`zenoh_router`, as deployed: the shipped
+deploy/zenoh/{vehicle,base}-router.json5), the side's services are its clients, and the base
+router reaches the vehicle router only through `link_sim`; the flight process joins each router
+over a Unix socket, never over IP, so it opens no path around the link. It relays the vehicle's
+ground truth to the pilot on `sim/eyes` (the pilot sees the vehicle, not its WiFi). It records
+the vehicle's messages as the vehicle side sees them (set points as they arrive there) and the
+base station's (boundary, haptic) as the base side does, and ends every process it started,
+also on Ctrl-C.
 A service that dies mid-flight is recorded as lost (when, and its exit code) and the flight
 goes on, so the record shows what the others did without it, until the autopilot has been
 commanded zero velocity for HOLD_SEEN_S (the fail-safe has been seen) or the time limit.
@@ -16,6 +23,8 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import shutil
+import tempfile
 import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -24,13 +33,40 @@ from typing import Any, Literal
 
 import zenoh
 
+from dkb_common.config import ConfigError, load_config, parse_override
 from dkb_common.flight_record import RecordWriter
+from dkb_common.sim.link_model import LinkModel, LinkProfile
+from dkb_common.sim.link_report import HoldTimeline
 from dkb_common.sim.pilot import WallAttemptsConfig
 from dkb_common.sim.world import load_world
-from dkb_common.wire.messages import DecodeError, ServiceStatus, SimTruth, decode
-from dkb_common.wire.status import HapticSimStats
-from dkb_common.wire.topology import SIM_TRUTH, STATUS, key, vehicle_pattern
+from dkb_common.wire.messages import (
+    ClockSyncReply,
+    ClockSyncRequest,
+    DecodeError,
+    ServiceStatus,
+    SimTruth,
+    VehicleState,
+    VelocitySetpoint,
+    decode,
+    encode,
+)
+from dkb_common.wire.status import HapticSimStats, LinkSimStats
+from dkb_common.wire.topology import (
+    BOUNDARY,
+    CLOCK,
+    CMD_VELOCITY,
+    HAPTIC,
+    SCAN,
+    SIM_EYES,
+    SIM_TRUTH,
+    STATE,
+    STATUS,
+    key,
+    key_pattern,
+    vehicle_pattern,
+)
 from services.common.clock import MONOTONIC, Clock
+from services.common.lifecycle import Worker
 from services.launch import Launcher, free_port, router_config, wait_alive
 
 log = logging.getLogger("dkb.flight")
@@ -46,6 +82,16 @@ SERVICES = (
     "haptic_sim",
 )
 BASE_STATION = ("boundary", "joystick")
+VEHICLE_SIDE = ("vehicle_sim", "laser_sim", "velocity_executor", "sensor_publisher")
+BASE_SIDE = ("boundary", "joystick", "haptic_sim")
+# with a link: each side's router and the emulator between them, started before the services
+LINK_PROCESSES = ("router_vehicle", "router_base", "link_sim")
+SIDE_OF = {**{s: "vehicle" for s in (*VEHICLE_SIDE, "router_vehicle")},
+           **{s: "base" for s in (*BASE_SIDE, "router_base", "link_sim")}}
+DEPLOY_DIR = Path(__file__).resolve().parents[1] / "deploy"
+LINK_PROFILES_DIR = DEPLOY_DIR / "links"
+RTT_PROBE_HZ = 2.0  # the flight's own clock exchanges base -> vehicle, for the link's RTT
+RTT_PROBE_TIMEOUT_S = 1.0
 # a flight without --duration ends when the pilot is done, at the latest after this
 SCENARIO_LIMIT_S: Mapping[Scenario, float] = {"A": 90.0, "B": 120.0}
 MAX_DURATION_S = 3600.0
@@ -78,6 +124,9 @@ class FlightConfig:
     pilot_params: Mapping[str, Any] = field(default_factory=dict)  # the pilot model's own keys
     world: str | None = None  # a world file instead of the scenario's
     startup_timeout_s: float = 40.0
+    # an emulated link between the sides: a deploy/links profile name or file (None: one router)
+    link: str | None = None
+    link_set: tuple[str, ...] = ()  # KEY=VALUE overrides of the profile (values as in TOML)
 
     def __post_init__(self) -> None:
         if self.scenario not in ("A", "B"):
@@ -97,6 +146,46 @@ class FlightConfig:
             raise ValueError("head_on_only: only scenario A has attempts at a wall")
         if self.vehicle_radius_m >= self.d_sf_m:
             raise ValueError("vehicle_radius_m: d_sf_m must include the vehicle radius")
+        if self.link_set and self.link is None:
+            raise ValueError("link_set: needs a link")
+        if self.link is not None:
+            self.link_profile()  # a missing profile or a bad key stops here
+
+    def link_path(self) -> Path | None:
+        """The link profile's file: a name from deploy/links, or a path."""
+        if self.link is None:
+            return None
+        p = Path(self.link)
+        return p if p.suffix == ".toml" or "/" in self.link else LINK_PROFILES_DIR / f"{p}.toml"
+
+    def link_table(self) -> dict[str, Any]:
+        """`link_set` as the nested `[link]` table of link_sim's config."""
+        table: dict[str, Any] = {}
+        for text in self.link_set:
+            try:
+                path, value = parse_override(text)
+            except ConfigError as e:
+                raise ValueError(f"link_set: {e}".replace("--set ", "")) from None
+            node = table
+            for part in path[:-1]:
+                node = node.setdefault(part, {})
+                if not isinstance(node, dict):
+                    raise ValueError(f"link_set: {text!r}: {part} is not a table")
+            node[path[-1]] = value
+        return table
+
+    def link_profile(self) -> LinkProfile | None:
+        """The profile the link flies (its file with `link_set` on top); ValueError if bad."""
+        path = self.link_path()
+        if path is None:
+            return None
+        if not path.is_file():
+            known = ", ".join(sorted(p.stem for p in LINK_PROFILES_DIR.glob("*.toml")))
+            raise ValueError(f"link: no profile {self.link!r} (no file {path}; known: {known})")
+        try:
+            return load_config(LinkProfile, str(path), self.link_set)
+        except ConfigError as e:
+            raise ValueError(f"link: {e}") from None
 
     def world_name(self) -> str:
         return self.world or self.scenario
@@ -173,6 +262,14 @@ class FlightResult:
     exit_codes: dict[str, int | None] = field(default_factory=dict)
     lost: tuple[LostService, ...] = ()
     logs: dict[str, Path] = field(default_factory=dict)  # each service's log file
+    holds: tuple[HoldTimeline, ...] = ()  # the joystick's and the executor's
+    rtts_ns: tuple[int, ...] = ()  # the flight's clock exchanges base -> vehicle
+    rtt_lost: int = 0  # exchanges without an answer within RTT_PROBE_TIMEOUT_S
+    link: tuple[int, LinkSimStats] | None = None  # link_sim's last counters, when read
+    link_profile: LinkProfile | None = None
+
+    def link_model(self) -> LinkModel | None:
+        return None if self.link_profile is None else LinkModel(self.link_profile)
 
 
 def _session(router_port: int, listen_port: int) -> dict[str, Any]:
@@ -194,18 +291,77 @@ def _pilot_table(cfg: FlightConfig) -> dict[str, Any]:
     return {"pilot": "waypoint_course", "pilot_params": table}
 
 
-def service_configs(cfg: FlightConfig, ports: Mapping[str, int]) -> dict[str, dict[str, Any]]:
-    """The config of every service of the flight (what `dkb run` reads from TOML)."""
+@dataclass(frozen=True, kw_only=True)
+class LinkLayout:
+    """Where the two sides of a flight over a link meet: the vehicle router's WiFi address
+    (loopback, or the vehicle's veth address in its network namespace) and the directory of
+    the Unix sockets the flight process joins each router on."""
+
+    vehicle_addr: str = "127.0.0.1"
+    sock_dir: Path = Path("/tmp")
+
+    def sock(self, side: str) -> str:
+        return f"unixsock-stream/{self.sock_dir / f'{side}.sock'}"
+
+
+def _client(port: int) -> dict[str, Any]:
+    return {"mode": "client", "connect": [f"tcp/127.0.0.1:{port}"], "multicast_scouting": False}
+
+
+def link_configs(cfg: FlightConfig, ports: Mapping[str, int],
+                 layout: LinkLayout) -> dict[str, dict[str, Any]]:
+    """The routers of both sides and the emulator between them (flight over a link)."""
+    ident = {"fleet": cfg.fleet, "vehicle": cfg.vehicle}
+    v = layout.vehicle_addr
+    return {
+        "router_vehicle": {
+            "identity": {**ident, "name": "router_vehicle"},
+            "session": {
+                "zenoh_config_file": str(DEPLOY_DIR / "zenoh" / "vehicle-router.json5"),
+                "listen": [f"tcp/127.0.0.1:{ports['router_vehicle']}",
+                           f"tcp/{v}:{ports['router_vehicle_wifi']}", layout.sock("vehicle")],
+            },
+        },
+        "link_sim": {
+            "identity": {**ident, "name": "link_sim"},
+            "session": _client(ports["router_base"]),
+            "profile": str(cfg.link_path()),
+            "target": f"{v}:{ports['router_vehicle_wifi']}",
+            "listen": f"127.0.0.1:{ports['link']}",
+            "transport": "tcp",
+            "link": cfg.link_table(),
+        },
+        "router_base": {
+            "identity": {**ident, "name": "router_base"},
+            "session": {
+                "zenoh_config_file": str(DEPLOY_DIR / "zenoh" / "base-router.json5"),
+                "listen": [f"tcp/127.0.0.1:{ports['router_base']}", layout.sock("base")],
+                "connect": [f"tcp/127.0.0.1:{ports['link']}"],
+            },
+        },
+    }
+
+
+def service_configs(cfg: FlightConfig, ports: Mapping[str, int],
+                    layout: LinkLayout | None = None) -> dict[str, dict[str, Any]]:
+    """The config of every process of the flight (what `dkb run` reads from TOML): the
+    services, and with a link the routers and the emulator."""
     world_ref = cfg.world_name()
     load_world(world_ref)  # fail here, before any process starts, if the world is bad
     ident = {"fleet": cfg.fleet, "vehicle": cfg.vehicle}
-    r = ports["router"]
+    linked = cfg.link is not None
 
     def base(name: str) -> dict[str, Any]:
-        return {"identity": dict(ident), "session": _session(r, ports[f"zenoh_{name}"])}
+        if linked:  # a client of its own side's router
+            router = "router_vehicle" if SIDE_OF[name] == "vehicle" else "router_base"
+            return {"identity": dict(ident), "session": _client(ports[router])}
+        return {"identity": dict(ident), "session": _session(ports["router"],
+                                                             ports[f"zenoh_{name}"])}
 
     pilot = _pilot_table(cfg)
+    links = link_configs(cfg, ports, layout or LinkLayout()) if linked else {}
     return {
+        **links,
         "vehicle_sim": {
             **base("vehicle_sim"),
             "port": ports["mavlink"],
@@ -260,6 +416,7 @@ def service_configs(cfg: FlightConfig, ports: Mapping[str, int]) -> dict[str, di
             **base("haptic_sim"),
             "port": ports["haptic"],
             "world": world_ref,
+            "view": "eyes" if linked else "truth",
             **pilot,
         },
     }
@@ -268,59 +425,102 @@ def service_configs(cfg: FlightConfig, ports: Mapping[str, int]) -> dict[str, di
 def allocate_ports() -> dict[str, int]:
     ports = {"router": free_port(), "mavlink": free_port("udp"), "scip": free_port(),
              "haptic": free_port("udp")}
-    for name in SERVICES:
-        ports[f"zenoh_{name}"] = free_port()
+    for name in (*SERVICES, "router_vehicle", "router_vehicle_wifi", "router_base", "link"):
+        ports[f"zenoh_{name}" if name in SERVICES else name] = free_port()
     return ports
 
 
 class Flight:
-    """Runs one flight; use as a context manager so every process is always ended."""
+    """Runs one flight; use as a context manager so every process is always ended.
 
-    def __init__(self, cfg: FlightConfig, *, clock: Clock = MONOTONIC) -> None:
+    `layout` and `prefixes` (argv prefix per side, e.g. `ip netns exec NAME`) place the two
+    sides of a flight over a link; by default both run on this host's loopback.
+    """
+
+    def __init__(self, cfg: FlightConfig, *, clock: Clock = MONOTONIC,
+                 layout: LinkLayout | None = None,
+                 prefixes: Mapping[str, tuple[str, ...]] | None = None) -> None:
         self.cfg = cfg
         self.clock = clock
+        self.linked = cfg.link is not None
         self.out_dir = Path(cfg.out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
+        self._own_sock_dir: Path | None = None
+        if self.linked and layout is None:
+            # short and private: a Unix socket path has at most 107 bytes
+            self._own_sock_dir = Path(tempfile.mkdtemp(prefix="dkb-sim-"))
+            layout = LinkLayout(sock_dir=self._own_sock_dir)
+        self.layout = layout
+        self.prefixes = dict(prefixes or {})
         self.ports = allocate_ports()
-        self.configs = service_configs(cfg, self.ports)
+        self.configs = service_configs(cfg, self.ports, layout)
         self.launcher = Launcher(self.out_dir / "services", clock=clock)
         self.record_path = self.out_dir / "record.msgpack"
         self._record_fh = self.record_path.open("wb")
         self._writer = RecordWriter(self._record_fh)
         self._lock = threading.Lock()
-        self._session: zenoh.Session | None = None
-        self._sub: Any = None
-        self._truth_key = key(SIM_TRUTH, cfg.fleet, cfg.vehicle)
+        self._sessions: dict[str, zenoh.Session] = {}  # "vehicle", "base"; one router: both
+        self._router: zenoh.Session | None = None
+        self._subs: list[Any] = []
+        self._eyes: Any = None
+        k = (cfg.fleet, cfg.vehicle)
+        self._truth_key = key(SIM_TRUTH, *k)
+        self._cmd_key = key(CMD_VELOCITY, *k)
+        self._state_key = key(STATE, *k)
         self._hold = HoldWatch()
+        self.holds = {"joystick": HoldTimeline(source="joystick"),
+                      "velocity_executor": HoldTimeline(source="velocity_executor")}
+        self.rtts_ns: list[int] = []  # the flight's own clock exchanges over the link
+        self.rtt_lost = 0
+        self._probe_stop = threading.Event()
+        self._probe: Worker | None = None
         self.exit_codes: dict[str, int | None] = {}
 
     # -- lifecycle -------------------------------------------------------------------------
 
     def __enter__(self) -> Flight:
-        self._session = zenoh.open(router_config(self.ports["router"]))
-        self._sub = self._session.declare_subscriber(
-            vehicle_pattern(self.cfg.fleet, self.cfg.vehicle),
-            self._on_sample,
-        )
+        if not self.linked:
+            self._router = zenoh.open(router_config(self.ports["router"]))
+            self._sessions = {"vehicle": self._router, "base": self._router}
+            self._subs.append(self._router.declare_subscriber(
+                vehicle_pattern(self.cfg.fleet, self.cfg.vehicle), self._on_sample))
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
 
     def close(self) -> None:
+        self._probe_stop.set()
+        if self._probe is not None:
+            self._probe.join()
         codes = self.launcher.stop_all()
         self.exit_codes = codes
-        if self._sub is not None:
-            self._sub.undeclare()
-            self._sub = None
-        if self._session is not None:
-            self._session.close()  # type: ignore[no-untyped-call]
-            self._session = None
+        for sub in self._subs:
+            sub.undeclare()
+        self._subs = []
+        if self._eyes is not None:
+            self._eyes.undeclare()
+            self._eyes = None
+        for sess in {id(x): x for x in self._sessions.values()}.values():
+            sess.close()  # type: ignore[no-untyped-call]
+        self._sessions = {}
+        self._router = None
         with self._lock:
             if not self._record_fh.closed:
                 self._record_fh.close()
+        if self._own_sock_dir is not None:
+            shutil.rmtree(self._own_sock_dir, ignore_errors=True)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        """One router for all: record everything; watch truth, set points and state."""
+        k = str(sample.key_expr)
+        self._record(sample)
+        if k == self._cmd_key:
+            self._watch_setpoint(sample)
+        elif k == self._state_key:
+            self._watch_state(sample)
+
+    def _record(self, sample: zenoh.Sample) -> None:
         now, k, payload = self.clock.now_ns(), str(sample.key_expr), sample.payload.to_bytes()
         moving: bool | None = None
         if k == self._truth_key:
@@ -332,11 +532,68 @@ class Flight:
             if moving is not None:
                 self._hold = self._hold.seen(now, moving=moving)
 
+    def _watch_setpoint(self, sample: zenoh.Sample) -> None:
+        """The joystick's holds, from the set points as they leave it."""
+        now = self.clock.now_ns()
+        with contextlib.suppress(DecodeError):
+            reason = decode(sample.payload.to_bytes(), VelocitySetpoint).fail_safe
+            with self._lock:
+                self.holds["joystick"] = self.holds["joystick"].observe(now, reason)
+
+    def _watch_state(self, sample: zenoh.Sample) -> None:
+        """The executor's holds (no fresh set point), from the vehicle state it publishes."""
+        now = self.clock.now_ns()
+        with contextlib.suppress(DecodeError):
+            held = decode(sample.payload.to_bytes(), VehicleState).holding
+            with self._lock:
+                tl = self.holds["velocity_executor"]
+                self.holds["velocity_executor"] = tl.observe(
+                    now, "no fresh set point" if held else "")
+
+    def _on_truth_linked(self, sample: zenoh.Sample) -> None:
+        self._record(sample)
+        if self._eyes is not None:  # the pilot's view of the vehicle, past the link
+            self._eyes.put(sample.payload.to_bytes())
+
+    def _join_sides(self) -> None:
+        """Open a client session on each side's router (over its Unix socket), subscribe."""
+        assert self.layout is not None
+        f, v = self.cfg.fleet, self.cfg.vehicle
+        for side in ("vehicle", "base"):
+            conf = zenoh.Config()
+            conf.insert_json5("mode", '"client"')
+            conf.insert_json5("connect/endpoints", f'["{self.layout.sock(side)}"]')
+            conf.insert_json5("connect/timeout_ms", str(int(self.cfg.startup_timeout_s * 1e3)))
+            conf.insert_json5("scouting/multicast/enabled", "false")
+            self._sessions[side] = zenoh.open(conf)
+        veh, base = self._sessions["vehicle"], self._sessions["base"]
+        self._eyes = base.declare_publisher(key(SIM_EYES, f, v),
+                                            congestion_control=zenoh.CongestionControl.DROP)
+        self._subs += [
+            veh.declare_subscriber(key_pattern(SCAN, f, v, sensor="*"), self._record),
+            veh.declare_subscriber(self._state_key, self._on_state_linked),
+            veh.declare_subscriber(self._cmd_key, self._record),  # as they reach the vehicle
+            veh.declare_subscriber(self._truth_key, self._on_truth_linked),
+            base.declare_subscriber(key(BOUNDARY, f, v), self._record),
+            base.declare_subscriber(key(HAPTIC, f, v), self._record),
+            base.declare_subscriber(self._cmd_key, self._watch_setpoint),  # as they leave
+        ]
+
+    def _on_state_linked(self, sample: zenoh.Sample) -> None:
+        self._record(sample)
+        self._watch_state(sample)
+
+    def session_of(self, service: str) -> zenoh.Session:
+        """The flight's session on the side of `service`."""
+        side = SIDE_OF.get(service, "vehicle")
+        if side not in self._sessions:
+            raise RuntimeError("flight not started")
+        return self._sessions[side]
+
     @property
     def session(self) -> zenoh.Session:
-        if self._session is None:
-            raise RuntimeError("flight not started")
-        return self._session
+        """The flight's session on the vehicle's side (the one router without a link)."""
+        return self.session_of("vehicle_sim")
 
     # -- steps -----------------------------------------------------------------------------
 
@@ -348,17 +605,35 @@ class Flight:
                 f"service {p.name} exited with code {p.popen.returncode}:\n{p.log_tail()}"
             )
 
+    def _start(self, name: str) -> None:
+        service = "zenoh_router" if name.startswith("router_") else name
+        self.launcher.start(service, self.configs[name], name=name,
+                            prefix=self.prefixes.get(SIDE_OF[name], ()))
+
     def start(self) -> None:
-        """Start every service (onboard and simulators first) and wait until all are alive."""
+        """Start every service (onboard and simulators first) and wait until all are alive;
+        with a link, both routers and the emulator before them."""
+        if self.linked:
+            self._start("router_vehicle")
+            self._start("router_base")  # dials the link until link_sim listens
+            try:
+                self._join_sides()  # waits until both routers listen
+            except zenoh.ZError as e:
+                self._check_processes()
+                raise RuntimeError(f"cannot join the routers: {e}") from None
+            self._start("link_sim")  # a client of the base router
         for name in SERVICES:
-            self.launcher.start(name, self.configs[name])
-        wait_alive(self.session, self.cfg.fleet, self.cfg.vehicle, SERVICES,
-                   timeout_s=self.cfg.startup_timeout_s, check=self._check_processes,
-                   clock=self.clock)
+            self._start(name)
+        names = (*LINK_PROCESSES, *SERVICES) if self.linked else SERVICES
+        for side in ("vehicle", "base"):
+            wait_alive(self._sessions[side], self.cfg.fleet, self.cfg.vehicle,
+                       [n for n in names if SIDE_OF.get(n) == side or not self.linked],
+                       timeout_s=self.cfg.startup_timeout_s, check=self._check_processes,
+                       clock=self.clock)
 
     def status(self, service: str, timeout_s: float = 2.0) -> ServiceStatus | None:
         k = key(STATUS, self.cfg.fleet, self.cfg.vehicle, service=service)
-        for reply in self.session.get(k, timeout=timeout_s):
+        for reply in self.session_of(service).get(k, timeout=timeout_s):
             if reply.ok is not None:
                 try:
                     return decode(reply.ok.payload.to_bytes(), ServiceStatus)
@@ -371,6 +646,44 @@ class Flight:
         st = self.status("haptic_sim", timeout_s=timeout_s)
         stats = None if st is None else st.stats
         return stats if isinstance(stats, HapticSimStats) else None
+
+    def link_stats(self, timeout_s: float = 1.0) -> tuple[int, LinkSimStats] | None:
+        """link_sim's counters and when they were read (flight clock); None if no answer."""
+        st = self.status("link_sim", timeout_s=timeout_s)
+        t = self.clock.now_ns()
+        stats = None if st is None else st.stats
+        return (t, stats) if isinstance(stats, LinkSimStats) else None
+
+    def _probe_rtt(self) -> None:
+        """Clock exchanges base -> vehicle at RTT_PROBE_HZ: the link's round trip as the
+        services' own clock sync sees it (a timeout counts as lost)."""
+        k = key(CLOCK, self.cfg.fleet, self.cfg.vehicle)
+        base = self._sessions["base"]
+        period_ns = int(1e9 / RTT_PROBE_HZ)
+        seq = 0
+        next_ns = self.clock.now_ns()
+        while not self._probe_stop.is_set():
+            t1 = self.clock.now_ns()
+            req = ClockSyncRequest(source="sim/flight", seq=seq, t1_ns=t1)
+            seq += 1
+            rtt: int | None = None
+            for r in base.get(k, payload=encode(req), timeout=RTT_PROBE_TIMEOUT_S):
+                t4 = self.clock.now_ns()
+                if r.ok is None:
+                    continue
+                with contextlib.suppress(DecodeError):
+                    rep = decode(r.ok.payload.to_bytes(), ClockSyncReply)
+                    if rep.seq == req.seq:
+                        rtt = (t4 - t1) - (rep.t3_ns - rep.t2_ns)
+            if self._probe_stop.is_set():
+                break  # the flight ended while it waited: not the link's loss
+            with self._lock:
+                if rtt is None:
+                    self.rtt_lost += 1
+                else:
+                    self.rtts_ns.append(rtt)
+            next_ns = max(next_ns + period_ns, self.clock.now_ns())
+            self.clock.wait_until_ns(next_ns, self._probe_stop)
 
     def lost(self) -> tuple[LostService, ...]:
         """The services that ended without being stopped, in the order they ended."""
@@ -408,6 +721,8 @@ class Flight:
         polled: dict[str, ServiceStatus] = {}  # the joystick's last answer, for the report
         noticed: set[str] = set()
         interrupted = False
+        self._probe = Worker("rtt-probe", self._probe_rtt, self._probe_stop)
+        self._probe.start()
         try:
             while not stop.is_set():
                 lost = self.lost()
@@ -433,10 +748,19 @@ class Flight:
         except KeyboardInterrupt:
             interrupted = True
         t1 = self.clock.now_ns()
+        self._probe_stop.set()
         lost_names = {p.name for p in self.launcher.lost()}
-        answered = {s: st for s in SERVICES if s not in lost_names
+        names = (*LINK_PROCESSES, *SERVICES) if self.linked else SERVICES
+        answered = {s: st for s in names if s not in lost_names
                     and (st := self.status(s, timeout_s=1.0)) is not None}
+        link = None
+        if self.linked and isinstance(st := answered.get("link_sim"), ServiceStatus) and \
+                isinstance(st.stats, LinkSimStats):
+            link = (self.clock.now_ns(), st.stats)
         self.close()
+        with self._lock:
+            holds = tuple(self.holds.values())
+            rtts = tuple(self.rtts_ns)
         return FlightResult(
             config=cfg,
             t0_ns=t0,
@@ -450,4 +774,9 @@ class Flight:
             exit_codes=self.exit_codes,
             lost=losses_in_flight(self.lost(), t1_ns=t1, interrupted=interrupted),
             logs={name: p.log_path for name, p in self.launcher.procs.items()},
+            holds=holds,
+            rtts_ns=rtts,
+            rtt_lost=self.rtt_lost,
+            link=link,
+            link_profile=cfg.link_profile(),
         )

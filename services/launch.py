@@ -15,7 +15,7 @@ import socket
 import subprocess
 import sys
 import threading
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -112,13 +112,19 @@ class Launcher:
         *,
         name: str | None = None,
         extra_args: Iterable[str] = (),
+        prefix: Sequence[str] = (),
     ) -> ServiceProcess:
-        """Start `dkb run service` with `config`; `name` (default: service) names its files."""
+        """Start `dkb run service` with `config`; `name` (default: service) names its files.
+
+        `prefix` runs it under a command that execs it, e.g. `NetnsPair.prefix(side)`
+        (`ip netns exec NS`): the pid stays the service's, so PR_SET_PDEATHSIG, stop and kill
+        reach the service itself. A prefix that forks instead would break all three.
+        """
         name = name or service
         cfg_path = self.write_config(name, config)
         log_path = self.workdir / f"{name}.log"
-        cmd = [self.python, "-m", "services.cli", "run", service, "--config", str(cfg_path),
-               *extra_args]
+        cmd = [*prefix, self.python, "-m", "services.cli", "run", service,
+               "--config", str(cfg_path), *extra_args]
         with log_path.open("wb") as log_fh:
             popen = subprocess.Popen(
                 cmd,

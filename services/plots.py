@@ -67,21 +67,36 @@ def _mark(ax: Axes, events: Sequence[tuple[float, str]], *, label: bool) -> None
                         color="m", annotation_clip=False)
 
 
+Spans = Sequence[tuple[float, float]]
+
+
+def _shade(ax: Axes, holds: Spans, outages: Spans) -> None:
+    """Holds shaded orange, link outages grey, over the whole height of the axes."""
+    for i, (a, b) in enumerate(outages):
+        ax.axvspan(a, b, color="0.3", alpha=0.25, lw=0, label="link outage" if i == 0 else None)
+    for i, (a, b) in enumerate(holds):
+        ax.axvspan(a, b, color="tab:orange", alpha=0.2, lw=0,
+                   label="vehicle held" if i == 0 else None)
+
+
 def plot_flight(s: Series, cfg: FlightConfig, path: Path,
-                events: Sequence[tuple[float, str]] = ()) -> None:
+                events: Sequence[tuple[float, str]] = (), *, holds: Spans = (),
+                outages: Spans = ()) -> None:
     """`flight_figure` as a PNG at `path`."""
-    fig = flight_figure(s, cfg, events)
+    fig = flight_figure(s, cfg, events, holds=holds, outages=outages)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
 def flight_figure(s: Series, cfg: FlightConfig,
-                  events: Sequence[tuple[float, str]] = ()) -> Figure:
+                  events: Sequence[tuple[float, str]] = (), *, holds: Spans = (),
+                  outages: Spans = ()) -> Figure:
     """Fig. 12/13 style: pilot input, set point and velocity per axis; clearance vs d_sf; map.
 
     `events` (time in s, text), e.g. a service lost mid-flight, are marked on every time axis
-    and named above the top one. The legends stand outside the axes, over no data.
+    and named above the top one; `holds` and link `outages` (start_s, end_s) are shaded on
+    every time axis. The legends stand outside the axes, over no data.
     """
     axes_idx = (0, 1)  # forward and sideways; the vehicle flies level
     names = "xyz"
@@ -95,6 +110,7 @@ def flight_figure(s: Series, cfg: FlightConfig,
         ax.plot(s.cmd_t, s.setpoint_body_m_s[:, i], "b--", lw=1.0, label="set point $v_{ref}$")
         ax.plot(s.state_t, s.velocity_body_m_s[:, i], "g--", lw=1.0, label="vehicle velocity")
         ax.set_ylabel(f"{names[i]} (m/s, body)")
+        _shade(ax, holds, outages)
         _mark(ax, events, label=row == 0)
         ax.grid(True, alpha=0.3)
     ax_c = fig.add_subplot(grid[len(axes_idx), 0], sharex=vel_axes[0])
@@ -104,6 +120,7 @@ def flight_figure(s: Series, cfg: FlightConfig,
     ax_c.axhline(cfg.vehicle_radius_m, color="r", lw=0.8, ls=":",
                  label=f"vehicle radius {cfg.vehicle_radius_m} m")
     ax_c.set_ylim(0.0, max(2.5, cfg.d_sf_m + cfg.d_th_m))
+    _shade(ax_c, holds, outages)
     _mark(ax_c, events, label=False)
     ax_c.set_xlabel("time (s) since every service was up")
     ax_c.set_ylabel("clearance (m)")
@@ -111,8 +128,9 @@ def flight_figure(s: Series, cfg: FlightConfig,
     # one legend for the time axes (the velocity panels share their curves), below them all
     handles, labels = vel_axes[0].get_legend_handles_labels()
     more_handles, more_labels = ax_c.get_legend_handles_labels()
-    fig.legend(handles + more_handles, labels + more_labels, loc="outside lower left",
-               ncol=6, fontsize=8, frameon=False)
+    legend = dict(zip(labels + more_labels, handles + more_handles, strict=True))  # shades once
+    fig.legend(list(legend.values()), list(legend), loc="outside lower left",
+               ncol=8, fontsize=8, frameon=False)
     ax_m = fig.add_subplot(grid[:, 1])
     world = load_world(cfg.world_name())
     for b in world.boxes:

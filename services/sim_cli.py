@@ -16,11 +16,13 @@ from dkb_common.flight_record import (
     series,
     summarize,
 )
-from dkb_common.wire.messages import ServiceStatus
+from dkb_common.sim.link_report import Percentiles, holds_report, loss_pct, outages_in_flight
+from dkb_common.wire.messages import ServiceStatus, VelocitySetpoint
 from dkb_common.wire.status import JoystickStats
 from services.argtypes import out_dir_problem, seconds_up_to
 from services.flight import (
     HOLD_SEEN_S,
+    LINK_PROFILES_DIR,
     MAX_DURATION_S,
     SCENARIO_LIMIT_S,
     Flight,
@@ -49,6 +51,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="autopilot the vehicle simulator emulates (default ardupilot)")
     parser.add_argument("--head-on", action="store_true",
                         help="scenario A only: every attempt straight at the wall")
+    profiles = ", ".join(sorted(p.stem for p in LINK_PROFILES_DIR.glob("*.toml")))
+    parser.add_argument("--link", default=None, metavar="PROFILE",
+                        help=f"fly the two sides over an emulated link, each side with its own "
+                             f"Zenoh router: a profile of deploy/links ({profiles}) or a file")
+    parser.add_argument("--link-set", dest="link_set", action="append", default=[],
+                        metavar="KEY=VALUE",
+                        help="override a key of the link profile (VALUE as in TOML, e.g. "
+                             "uplink.delay_ms=30 or 'outages.scheduled=[[10, 5]]'); repeatable")
     parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
     parser.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING"])
 
@@ -67,6 +77,42 @@ def _fail_safe(statuses: dict[str, ServiceStatus]) -> dict[str, Any]:
         "fail_safe_episodes": js.fail_safe_episodes,
         "fail_safe_reasons": dict(js.fail_safe_counts),
         "first_fail_safe": js.first_fail_safe or None,
+    }
+
+
+def link_report(result: FlightResult,
+                messages: list[tuple[int, str, Any]]) -> dict[str, Any] | None:
+    """The link a flight flew over: profile, round trips of the flight's own clock exchanges
+    (base -> vehicle), loss, outages on the flight's time, bytes each way, and how old the set
+    points were when they reached the vehicle side."""
+    cfg = result.config
+    ages = [t - m.stamp_ns for t, k, m in messages if isinstance(m, VelocitySetpoint)
+            and t >= result.t0_ns]
+    out: dict[str, Any] = {
+        "profile": None if result.link_profile is None else result.link_profile.name,
+        "rtt": {**Percentiles.of_ns(result.rtts_ns).as_report(), "lost": result.rtt_lost},
+        "setpoint_age_at_vehicle": Percentiles.of_ns(ages).as_report(),
+    }
+    if cfg.link is None:
+        return out
+    model = result.link_model()
+    if result.link is None or model is None:
+        return {**out, "loss_pct": None, "outages": None, "outage_s": None, "bytes": None}
+    read_ns, st = result.link
+    epoch_ns = read_ns - int(st.elapsed_s * 1e9)  # the link's time 0 on the flight's clock
+    spans = outages_in_flight(model.outages.spans, epoch_ns=epoch_ns, t0_ns=result.t0_ns,
+                              t1_ns=result.t1_ns)
+    lost_up = st.uplink.dropped_loss + st.uplink.stalls
+    lost_down = st.downlink.dropped_loss + st.downlink.stalls
+    return {
+        **out,
+        "transport": st.transport,
+        # TCP loses no bytes: a loss event stalls the stream (counted per relayed chunk)
+        "loss_pct": {"uplink": loss_pct(units_in=st.uplink.units_in, lost=lost_up),
+                     "downlink": loss_pct(units_in=st.downlink.units_in, lost=lost_down)},
+        "outages": [list(x) for x in spans],
+        "outage_s": round(sum(e - s for s, e in spans), 3),
+        "bytes": {"uplink": st.uplink.bytes_out, "downlink": st.downlink.bytes_out},
     }
 
 
@@ -96,6 +142,10 @@ def report(result: FlightResult) -> dict[str, Any]:
         "services_lost": lost,
         "hold_after_loss_ms": None if hold_s is None else round(hold_s * 1e3, 1),
         "interrupted": result.interrupted,
+        # every time the vehicle was held: the joystick failed safe (zero set points), or the
+        # executor had no fresh set point (its watchdog); seconds since the flight start
+        "holds": holds_report(result.holds, t0_ns=result.t0_ns, t1_ns=result.t1_ns),
+        "link": link_report(result, messages),
         "pilot": None if result.pilot is None else plain(result.pilot),
         "messages_recorded": result.entries,
         "messages_invalid": bad,
@@ -116,6 +166,11 @@ def _print_report(rep: dict[str, Any], result: FlightResult, png: Path, out_dir:
     print(f"  boundary active    {rep['boundary_active_s']} s")
     print(f"  set points         {rep['setpoints']} at {rep['setpoint_rate_hz']} Hz")
     print(f"  fail-safe holds    {_holds_text(rep, joystick_log)}")
+    held = sum(h["end_s"] - h["start_s"] for h in rep["holds"])
+    print(f"  held               {len(rep['holds'])} times, {held:.1f} s in all (report: holds)")
+    link = rep["link"]
+    if link is not None:
+        print(f"  link               {_link_text(link)}")
     for x in rep["services_lost"]:
         print(f"  service lost       {x['service']} at {x['t_s']} s (exit code {x['exit_code']})")
     if rep["services_lost"]:
@@ -139,6 +194,21 @@ def _holds_text(rep: dict[str, Any], log: Path) -> str:
     return f"{text} ({why}; see {log})"
 
 
+def _link_text(link: dict[str, Any]) -> str:
+    """The link in one line: RTT, set-point age, and with an emulated link its loss,
+    outages and bytes."""
+    rtt, age = link["rtt"], link["setpoint_age_at_vehicle"]
+    text = (f"RTT p50 {rtt['p50_ms']} / p99 {rtt['p99_ms']} ms ({rtt['lost']} of "
+            f"{rtt['n'] + rtt['lost']} exchanges lost); set point age at the vehicle p50 "
+            f"{age['p50_ms']} / p99 {age['p99_ms']} ms")
+    if link["profile"] is None:
+        return text
+    loss, b = link.get("loss_pct") or {}, link.get("bytes") or {}
+    return (f"{link['profile']}: {text}; loss up {loss.get('uplink')} % / down "
+            f"{loss.get('downlink')} %; {len(link.get('outages') or [])} outages, "
+            f"{link.get('outage_s')} s; {b.get('uplink')} B up, {b.get('downlink')} B down")
+
+
 def loss_line(lost: LostService, t_s: float, cfg: FlightConfig) -> str:
     """What `dkb sim` prints on stderr when it notices a lost service."""
     return (f"dkb sim: {lost.service} lost at {t_s:.1f} s (exit code {lost.exit_code}); "
@@ -154,7 +224,8 @@ def run(args: argparse.Namespace) -> int:
     out_dir: Path = args.out or Path("out") / f"sim-{args.scenario}"
     try:
         cfg = FlightConfig(scenario=args.scenario, mode=args.mode, duration_s=args.duration,
-                           out_dir=out_dir, flavour=args.flavour, head_on_only=args.head_on)
+                           out_dir=out_dir, flavour=args.flavour, head_on_only=args.head_on,
+                           link=args.link, link_set=tuple(args.link_set))
     except ValueError as exc:
         print(f"dkb sim: {exc}", file=sys.stderr)
         return 2
@@ -163,7 +234,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"dkb sim: --out {out_dir}: {problem}", file=sys.stderr)
         return 2
     if not args.json:
-        print(f"dkb sim: scenario {cfg.scenario}, {cfg.mode} mode, starting 7 services ...",
+        over = "" if cfg.link is None else f" over link {cfg.link} (2 routers and link_sim)"
+        print(f"dkb sim: scenario {cfg.scenario}, {cfg.mode} mode, starting 7 services{over} ...",
               flush=True)
 
     def on_loss(lost: LostService, t_s: float) -> None:
@@ -183,7 +255,10 @@ def run(args: argparse.Namespace) -> int:
     messages, _ = decode_entries(read_record(result.record_path))
     png = out_dir / "flight.png"
     losses = [(x["t_s"], f"{x['service']} lost") for x in rep["services_lost"]]
-    plot_flight(series(messages, t0_ns=result.t0_ns, k1=cfg.k1), cfg, png, events=losses)
+    link = rep["link"] or {}
+    plot_flight(series(messages, t0_ns=result.t0_ns, k1=cfg.k1), cfg, png, events=losses,
+                holds=[(h["start_s"], h["end_s"]) for h in rep["holds"]],
+                outages=[(a, b) for a, b in link.get("outages") or []])
     rep["png"] = str(png)
     (out_dir / "report.json").write_text(json.dumps(rep, indent=2) + "\n")
     if args.json:

@@ -203,10 +203,18 @@ SIM_TRUTH: Topic[SimTruth] = Topic(
     publishers=("vehicle_sim",), subscribers=("laser_sim", "haptic_sim", "tools"),
     description="simulator ground truth (simulators, tests and reports only)",
 )
+SIM_EYES: Topic[SimTruth] = Topic(
+    name="sim/eyes", pattern="sim/eyes", msg_type=SimTruth, kind=P, rate_hz=100.0,
+    priority=Priority.DATA, congestion=DROP, express=False, reliability=BE, latest_value=True,
+    publishers=("dkb sim",), subscribers=("haptic_sim",),
+    description="the ground truth as the pilot sees the vehicle: relayed by dkb sim from the "
+                "vehicle side to the base side past the link (eyes, not WiFi)",
+)
 
 TOPICS: dict[str, Topic[Any]] = {
     t.name: t
-    for t in (SCAN, STATE, CMD_VELOCITY, BOUNDARY, HAPTIC, STATUS, SVC, CLOCK, SIM_TRUTH)
+    for t in (SCAN, STATE, CMD_VELOCITY, BOUNDARY, HAPTIC, STATUS, SVC, CLOCK, SIM_TRUTH,
+              SIM_EYES)
 }
 
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -38,7 +38,7 @@ from dkb_common.sim.pilot import (
 from dkb_common.sim.world import World, load_world
 from dkb_common.wire.messages import SimTruth
 from dkb_common.wire.status import HapticSimStats
-from dkb_common.wire.topology import SIM_TRUTH
+from dkb_common.wire.topology import SIM_EYES, SIM_TRUTH
 from services.drivers.haptic import UdpDeviceEndpoint
 from services.runtime import Service
 
@@ -82,12 +82,17 @@ class HapticSimConfig(ServiceConfig):
     world: str | None = None
     joystick: JoystickParams = field(default_factory=JoystickParams)
     truth_stale_ms: float = 100.0
+    # where the pilot sees the vehicle: sim/truth on one router, or sim/eyes, relayed past the
+    # link by `dkb sim --link` when the base side has its own router
+    view: Literal["truth", "eyes"] = "truth"
 
     def __post_init__(self) -> None:
         if not 0 < self.port < 65536:
             raise ValueError(f"port: {self.port} not in 1..65535")
         if not (math.isfinite(self.loop_hz) and 100.0 <= self.loop_hz <= 10_000.0):
             raise ValueError(f"loop_hz: {self.loop_hz!r} not in [100, 10000]")
+        if self.view not in ("truth", "eyes"):
+            raise ValueError(f"view: {self.view!r} not one of truth, eyes")
         for name in ("hold_timeout_ms", "truth_stale_ms"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 1.0 <= v <= 10_000.0):
@@ -157,7 +162,7 @@ class HapticSimNode:
         self.host_quiet = True
         self.last_tick_ns: int | None = None
         self.seq = 0
-        self.truth_in = svc.subscribe_latest(SIM_TRUTH)
+        self.truth_in = svc.subscribe_latest(SIM_TRUTH if cfg.view == "truth" else SIM_EYES)
         self.loop = svc.every(cfg.loop_hz, self.tick, name="tick")
         host, port = endpoint.address
         self.device = f"udp {host}:{port}"
@@ -226,7 +231,7 @@ class HapticSimNode:
 
 def run_haptic_sim(cfg: HapticSimConfig) -> int:
     with UdpDeviceEndpoint(cfg.host, cfg.port) as endpoint, Service(
-        cfg.identity, cfg.session
+        cfg.identity, cfg.session, host_clock=cfg.host_clock
     ) as svc:
         HapticSimNode(cfg, svc, endpoint)
         return svc.run()

@@ -30,12 +30,13 @@ def test_required_topics_declared() -> None:
         "svc": None,
         "clock": m.ClockSyncReply,
         "sim/truth": m.SimTruth,
+        "sim/eyes": m.SimTruth,
     }
     assert {n: tp.msg_type for n, tp in t.TOPICS.items()} == want
     assert t.TOPICS["clock"].request_type is m.ClockSyncRequest
 
 
-ROLES = set(SERVICES) | {"tests", "tools", "every service"}
+ROLES = set(SERVICES) | {"tests", "tools", "every service", "dkb sim"}
 # service method -> the topic roles its module must hold
 ROLE_CALLS = {
     "publisher": "publishers",
