@@ -68,6 +68,7 @@ from dkb_common.wire.topology import (
 from services.common.clock import MONOTONIC, Clock
 from services.common.lifecycle import Worker
 from services.launch import Launcher, free_port, router_config, wait_alive
+from services.netns import NetnsPair
 
 log = logging.getLogger("dkb.flight")
 
@@ -127,6 +128,8 @@ class FlightConfig:
     # an emulated link between the sides: a deploy/links profile name or file (None: one router)
     link: str | None = None
     link_set: tuple[str, ...] = ()  # KEY=VALUE overrides of the profile (values as in TOML)
+    # "netns": each side in its own network namespace, on a veth pair (root only)
+    hosts: Literal["local", "netns"] = "local"
 
     def __post_init__(self) -> None:
         if self.scenario not in ("A", "B"):
@@ -148,6 +151,10 @@ class FlightConfig:
             raise ValueError("vehicle_radius_m: d_sf_m must include the vehicle radius")
         if self.link_set and self.link is None:
             raise ValueError("link_set: needs a link")
+        if self.hosts not in ("local", "netns"):
+            raise ValueError(f"hosts: expected local or netns, got {self.hosts!r}")
+        if self.hosts == "netns" and self.link is None:
+            raise ValueError("hosts: netns needs a link (the emulator sits between the sides)")
         if self.link is not None:
             self.link_profile()  # a missing profile or a bad key stops here
 
@@ -446,14 +453,28 @@ class Flight:
         self.out_dir = Path(cfg.out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self._own_sock_dir: Path | None = None
+        self.netns: NetnsPair | None = None
         if self.linked and layout is None:
             # short and private: a Unix socket path has at most 107 bytes
             self._own_sock_dir = Path(tempfile.mkdtemp(prefix="dkb-sim-"))
             layout = LinkLayout(sock_dir=self._own_sock_dir)
+            if cfg.hosts == "netns":  # the Unix sockets reach into both namespaces
+                try:
+                    self.netns = NetnsPair.create()
+                except BaseException:
+                    shutil.rmtree(self._own_sock_dir, ignore_errors=True)
+                    raise
+                layout = LinkLayout(vehicle_addr=self.netns.address("vehicle"),
+                                    sock_dir=self._own_sock_dir)
+                prefixes = {s: self.netns.prefix(s) for s in ("vehicle", "base")}
         self.layout = layout
         self.prefixes = dict(prefixes or {})
-        self.ports = allocate_ports()
-        self.configs = service_configs(cfg, self.ports, layout)
+        try:
+            self.ports = allocate_ports()
+            self.configs = service_configs(cfg, self.ports, layout)
+        except BaseException:
+            self._remove_hosts()
+            raise
         self.launcher = Launcher(self.out_dir / "services", clock=clock)
         self.record_path = self.out_dir / "record.msgpack"
         self._record_fh = self.record_path.open("wb")
@@ -508,8 +529,16 @@ class Flight:
         with self._lock:
             if not self._record_fh.closed:
                 self._record_fh.close()
+        self._remove_hosts()
+
+    def _remove_hosts(self) -> None:
+        """The namespaces (after every process in them has ended) and the socket directory."""
+        if self.netns is not None:
+            self.netns.close()
+            self.netns = None
         if self._own_sock_dir is not None:
             shutil.rmtree(self._own_sock_dir, ignore_errors=True)
+            self._own_sock_dir = None
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         """One router for all: record everything; watch truth, set points and state."""

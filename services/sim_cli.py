@@ -30,6 +30,7 @@ from services.flight import (
     FlightResult,
     LostService,
 )
+from services.netns import netns_unavailable_reason, sigterm_as_exit
 from services.status_cli import plain
 
 
@@ -59,6 +60,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar="KEY=VALUE",
                         help="override a key of the link profile (VALUE as in TOML, e.g. "
                              "uplink.delay_ms=30 or 'outages.scheduled=[[10, 5]]'); repeatable")
+    parser.add_argument("--hosts", choices=("local", "netns"), default="local",
+                        help="netns: each side in its own Linux network namespace on a veth "
+                             "pair, the link emulator on the path (needs root; implies --link "
+                             "ideal unless --link is given); default local (loopback)")
     parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
     parser.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING"])
 
@@ -131,6 +136,7 @@ def report(result: FlightResult) -> dict[str, Any]:
         "mode": cfg.mode,
         "world": cfg.world_name(),
         "flavour": cfg.flavour,
+        "hosts": cfg.hosts,
         **summarize(s, d_sf_m=cfg.d_sf_m, vehicle_radius_m=cfg.vehicle_radius_m),
         "duration_s": round(end_s, 2),
         "completed": result.completed,
@@ -222,10 +228,16 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(stream=sys.stderr, level=args.log_level,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     out_dir: Path = args.out or Path("out") / f"sim-{args.scenario}"
+    if args.hosts == "netns":
+        reason = netns_unavailable_reason()
+        if reason is not None:
+            print(f"dkb sim: --hosts netns: {reason}", file=sys.stderr)
+            return 2
+    link = args.link or ("ideal" if args.hosts == "netns" else None)
     try:
         cfg = FlightConfig(scenario=args.scenario, mode=args.mode, duration_s=args.duration,
                            out_dir=out_dir, flavour=args.flavour, head_on_only=args.head_on,
-                           link=args.link, link_set=tuple(args.link_set))
+                           link=link, link_set=tuple(args.link_set), hosts=args.hosts)
     except ValueError as exc:
         print(f"dkb sim: {exc}", file=sys.stderr)
         return 2
@@ -235,6 +247,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if not args.json:
         over = "" if cfg.link is None else f" over link {cfg.link} (2 routers and link_sim)"
+        if cfg.hosts == "netns":
+            over += ", each side in its own network namespace"
         print(f"dkb sim: scenario {cfg.scenario}, {cfg.mode} mode, starting 7 services{over} ...",
               flush=True)
 
@@ -242,7 +256,8 @@ def run(args: argparse.Namespace) -> int:
         print(loss_line(lost, t_s, cfg), file=sys.stderr, flush=True)
 
     try:
-        with Flight(cfg) as flight:
+        # SIGTERM ends the flight as Ctrl-C does: every process and namespace is removed
+        with sigterm_as_exit(KeyboardInterrupt), Flight(cfg) as flight:
             result = flight.fly(on_loss=on_loss)
     except (RuntimeError, TimeoutError) as exc:
         print(f"dkb sim: flight failed: {exc}", file=sys.stderr)

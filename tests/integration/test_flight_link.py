@@ -4,6 +4,10 @@ around the link); once it ends, the sides find each other again and fly."""
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
 import threading
 from collections import Counter
 from pathlib import Path
@@ -14,6 +18,8 @@ import zenoh
 from dkb_common.wire.status import ExecutorStats, LinkSimStats
 from dkb_common.wire.topology import PREFIX, parse_key
 from services.flight import Flight, FlightConfig
+from services.netns import netns_unavailable_reason
+from services.sim_cli import report
 from tests.conftest import TIMEOUT_S
 
 pytestmark = pytest.mark.integration
@@ -88,3 +94,76 @@ def test_during_an_outage_nothing_crosses_and_after_it_the_sides_meet(tmp_path: 
                   lambda: base.counts["state"] >= LOCAL_SAMPLES, TIMEOUT_S)
         veh.sub.undeclare()
         base.sub.undeclare()
+
+
+NETNS_REASON = netns_unavailable_reason()
+VEHICLE_PROCS = ("router_vehicle", "vehicle_sim", "laser_sim", "velocity_executor",
+                 "sensor_publisher")
+BASE_PROCS = ("router_base", "link_sim", "boundary", "joystick", "haptic_sim")
+needs_netns = pytest.mark.skipif(NETNS_REASON is not None, reason=str(NETNS_REASON))
+
+
+def _net_ns(pid: int) -> str:
+    return os.readlink(f"/proc/{pid}/ns/net")
+
+
+@needs_netns
+def test_netns_flight_runs_each_side_in_its_own_namespace(tmp_path: Path) -> None:
+    """--hosts netns: the vehicle side and the base side run in two namespaces (neither the
+    host's), set points cross the veth through the emulator, and every namespace is gone
+    after the flight."""
+    cfg = FlightConfig(scenario="B", out_dir=tmp_path, duration_s=8.0, link="ideal",
+                       hosts="netns")
+    with Flight(cfg) as flight:
+        assert flight.netns is not None
+        names = flight.netns.namespace("vehicle"), flight.netns.namespace("base")
+        flight.start()
+        procs = flight.launcher.procs
+        own = _net_ns(os.getpid())
+        vehicle_ns = {_net_ns(procs[n].pid) for n in VEHICLE_PROCS}
+        base_ns = {_net_ns(procs[n].pid) for n in BASE_PROCS}
+        assert len(vehicle_ns) == 1 and len(base_ns) == 1, (vehicle_ns, base_ns)
+        assert own not in vehicle_ns | base_ns and vehicle_ns != base_ns
+        result = flight.fly_started()
+    assert not result.lost, result.lost
+    rep = report(result)
+    assert rep["collisions"] == 0 and rep["hosts"] == "netns"
+    assert rep["link"]["setpoint_age_at_vehicle"]["n"] > 100  # set points reached the vehicle
+    assert rep["link"]["rtt"]["n"] > 5
+    left = set(subprocess.run(["ip", "netns", "list"], capture_output=True, text=True,
+                              check=True).stdout.split())
+    assert not set(names) & left, left
+    assert all(not p.alive() for p in procs.values())
+
+
+@needs_netns
+def test_sigterm_of_dkb_sim_removes_its_namespaces(tmp_path: Path) -> None:
+    """SIGTERM to `dkb sim --hosts netns` ends the flight as Ctrl-C does: it exits 130 and
+    leaves no namespace and no process behind."""
+    before = set(subprocess.run(["ip", "netns", "list"], capture_output=True, text=True,
+                                check=True).stdout.split())
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "sim", "--hosts", "netns", "--duration", "60",
+         "--out", str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()  # the start line: the namespaces exist from here
+        assert "network namespace" in line, line
+        # the flight is up once the recorder, which joins both sides, has written samples
+        record, ticker = tmp_path / "record.msgpack", threading.Event()
+        for _ in range(int(TIMEOUT_S * 20)):
+            if record.exists() and record.stat().st_size > 10_000:
+                break
+            ticker.wait(0.1)
+        else:
+            raise AssertionError("no flight recorded within the timeout")
+        proc.send_signal(signal.SIGTERM)
+        got, _ = proc.communicate(timeout=TIMEOUT_S)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, got
+    after = set(subprocess.run(["ip", "netns", "list"], capture_output=True, text=True,
+                               check=True).stdout.split())
+    assert {n for n in after - before if n.startswith("dkb-")} == set(), after
