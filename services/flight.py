@@ -86,9 +86,9 @@ BASE_STATION = ("boundary", "joystick")
 VEHICLE_SIDE = ("vehicle_sim", "laser_sim", "velocity_executor", "sensor_publisher")
 BASE_SIDE = ("boundary", "joystick", "haptic_sim")
 # with a link: each side's router and the emulator between them, started before the services
-LINK_PROCESSES = ("router_vehicle", "router_base", "link_sim")
+LINK_PROCESSES = ("router_vehicle", "router_base", "link_sim", "link_sim_udp")
 SIDE_OF = {**{s: "vehicle" for s in (*VEHICLE_SIDE, "router_vehicle")},
-           **{s: "base" for s in (*BASE_SIDE, "router_base", "link_sim")}}
+           **{s: "base" for s in (*BASE_SIDE, "router_base", "link_sim", "link_sim_udp")}}
 DEPLOY_DIR = Path(__file__).resolve().parents[1] / "deploy"
 LINK_PROFILES_DIR = DEPLOY_DIR / "links"
 RTT_PROBE_HZ = 2.0  # the flight's own clock exchanges base -> vehicle, for the link's RTT
@@ -128,6 +128,9 @@ class FlightConfig:
     # an emulated link between the sides: a deploy/links profile name or file (None: one router)
     link: str | None = None
     link_set: tuple[str, ...] = ()  # KEY=VALUE overrides of the profile (values as in TOML)
+    # the links between the routers: "tcp", one TCP link (a loss stalls the stream, nothing
+    # is lost); "tcp+udp" adds a best-effort UDP link (docs/network.md, "Session settings")
+    link_transport: Literal["tcp", "tcp+udp"] = "tcp"
     # "netns": each side in its own network namespace, on a veth pair (root only)
     hosts: Literal["local", "netns"] = "local"
 
@@ -151,6 +154,9 @@ class FlightConfig:
             raise ValueError("vehicle_radius_m: d_sf_m must include the vehicle radius")
         if self.link_set and self.link is None:
             raise ValueError("link_set: needs a link")
+        if self.link_transport not in ("tcp", "tcp+udp"):
+            raise ValueError(f"link_transport: expected tcp or tcp+udp, got "
+                             f"{self.link_transport!r}")
         if self.hosts not in ("local", "netns"):
             raise ValueError(f"hosts: expected local or netns, got {self.hosts!r}")
         if self.hosts == "netns" and self.link is None:
@@ -272,7 +278,8 @@ class FlightResult:
     holds: tuple[HoldTimeline, ...] = ()  # the joystick's and the executor's
     rtts_ns: tuple[int, ...] = ()  # the flight's clock exchanges base -> vehicle
     rtt_lost: int = 0  # exchanges without an answer within RTT_PROBE_TIMEOUT_S
-    link: tuple[int, LinkSimStats] | None = None  # link_sim's last counters, when read
+    # each relay's last counters (link_sim: TCP, link_sim_udp: UDP) and when they were read
+    link: dict[str, tuple[int, LinkSimStats]] = field(default_factory=dict)
     link_profile: LinkProfile | None = None
 
     def link_model(self) -> LinkModel | None:
@@ -320,33 +327,41 @@ def link_configs(cfg: FlightConfig, ports: Mapping[str, int],
     """The routers of both sides and the emulator between them (flight over a link)."""
     ident = {"fleet": cfg.fleet, "vehicle": cfg.vehicle}
     v = layout.vehicle_addr
-    return {
+    udp = cfg.link_transport == "tcp+udp"
+    wifi = [f"tcp/{v}:{ports['router_vehicle_wifi']}"]
+    dial = [f"tcp/127.0.0.1:{ports['link']}" + ("?rel=1" if udp else "")]
+    if udp:
+        wifi.append(f"udp/{v}:{ports['router_vehicle_wifi_udp']}?rel=0")
+        dial.append(f"udp/127.0.0.1:{ports['link_udp']}?rel=0")
+
+    def relay(name: str, transport: str, target: str, listen: str) -> dict[str, Any]:
+        return {"identity": {**ident, "name": name}, "session": _client(ports["router_base"]),
+                "profile": str(cfg.link_path()), "target": f"{v}:{ports[target]}",
+                "listen": f"127.0.0.1:{ports[listen]}", "transport": transport,
+                "link": cfg.link_table()}
+
+    out = {
         "router_vehicle": {
             "identity": {**ident, "name": "router_vehicle"},
             "session": {
                 "zenoh_config_file": str(DEPLOY_DIR / "zenoh" / "vehicle-router.json5"),
-                "listen": [f"tcp/127.0.0.1:{ports['router_vehicle']}",
-                           f"tcp/{v}:{ports['router_vehicle_wifi']}", layout.sock("vehicle")],
+                "listen": [f"tcp/127.0.0.1:{ports['router_vehicle']}", *wifi,
+                           layout.sock("vehicle")],
             },
-        },
-        "link_sim": {
-            "identity": {**ident, "name": "link_sim"},
-            "session": _client(ports["router_base"]),
-            "profile": str(cfg.link_path()),
-            "target": f"{v}:{ports['router_vehicle_wifi']}",
-            "listen": f"127.0.0.1:{ports['link']}",
-            "transport": "tcp",
-            "link": cfg.link_table(),
         },
         "router_base": {
             "identity": {**ident, "name": "router_base"},
             "session": {
                 "zenoh_config_file": str(DEPLOY_DIR / "zenoh" / "base-router.json5"),
                 "listen": [f"tcp/127.0.0.1:{ports['router_base']}", layout.sock("base")],
-                "connect": [f"tcp/127.0.0.1:{ports['link']}"],
+                "connect": dial,
             },
         },
+        "link_sim": relay("link_sim", "tcp", "router_vehicle_wifi", "link"),
     }
+    if udp:
+        out["link_sim_udp"] = relay("link_sim_udp", "udp", "router_vehicle_wifi_udp", "link_udp")
+    return out
 
 
 def service_configs(cfg: FlightConfig, ports: Mapping[str, int],
@@ -434,6 +449,8 @@ def allocate_ports() -> dict[str, int]:
              "haptic": free_port("udp")}
     for name in (*SERVICES, "router_vehicle", "router_vehicle_wifi", "router_base", "link"):
         ports[f"zenoh_{name}" if name in SERVICES else name] = free_port()
+    ports["router_vehicle_wifi_udp"] = free_port("udp")
+    ports["link_udp"] = free_port("udp")
     return ports
 
 
@@ -635,7 +652,8 @@ class Flight:
             )
 
     def _start(self, name: str) -> None:
-        service = "zenoh_router" if name.startswith("router_") else name
+        service = ("zenoh_router" if name.startswith("router_")
+                   else "link_sim" if name.startswith("link_sim") else name)
         self.launcher.start(service, self.configs[name], name=name,
                             prefix=self.prefixes.get(SIDE_OF[name], ()))
 
@@ -650,15 +668,21 @@ class Flight:
             except zenoh.ZError as e:
                 self._check_processes()
                 raise RuntimeError(f"cannot join the routers: {e}") from None
-            self._start("link_sim")  # a client of the base router
+            for name in ("link_sim", "link_sim_udp"):  # clients of the base router
+                if name in self.configs:
+                    self._start(name)
         for name in SERVICES:
             self._start(name)
-        names = (*LINK_PROCESSES, *SERVICES) if self.linked else SERVICES
+        names = self.process_names()
         for side in ("vehicle", "base"):
             wait_alive(self._sessions[side], self.cfg.fleet, self.cfg.vehicle,
                        [n for n in names if SIDE_OF.get(n) == side or not self.linked],
                        timeout_s=self.cfg.startup_timeout_s, check=self._check_processes,
                        clock=self.clock)
+
+    def process_names(self) -> tuple[str, ...]:
+        """Every process of the flight: with a link, the routers and relays first."""
+        return (*(n for n in LINK_PROCESSES if n in self.configs), *SERVICES)
 
     def status(self, service: str, timeout_s: float = 2.0) -> ServiceStatus | None:
         k = key(STATUS, self.cfg.fleet, self.cfg.vehicle, service=service)
@@ -779,13 +803,12 @@ class Flight:
         t1 = self.clock.now_ns()
         self._probe_stop.set()
         lost_names = {p.name for p in self.launcher.lost()}
-        names = (*LINK_PROCESSES, *SERVICES) if self.linked else SERVICES
+        names = self.process_names()
         answered = {s: st for s in names if s not in lost_names
                     and (st := self.status(s, timeout_s=1.0)) is not None}
-        link = None
-        if self.linked and isinstance(st := answered.get("link_sim"), ServiceStatus) and \
-                isinstance(st.stats, LinkSimStats):
-            link = (self.clock.now_ns(), st.stats)
+        read_ns = self.clock.now_ns()
+        link = {n: (read_ns, st.stats) for n, st in answered.items()
+                if isinstance(st.stats, LinkSimStats)}
         self.close()
         with self._lock:
             holds = tuple(self.holds.values())

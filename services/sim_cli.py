@@ -60,6 +60,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar="KEY=VALUE",
                         help="override a key of the link profile (VALUE as in TOML, e.g. "
                              "uplink.delay_ms=30 or 'outages.scheduled=[[10, 5]]'); repeatable")
+    parser.add_argument("--link-transport", choices=("tcp", "tcp+udp"), default="tcp",
+                        help="the links between the two routers: tcp (default), one TCP link "
+                             "(a loss stalls everything behind it); tcp+udp adds a best-effort "
+                             "UDP link (see docs/network.md for what each gives)")
     parser.add_argument("--hosts", choices=("local", "netns"), default="local",
                         help="netns: each side in its own Linux network namespace on a veth "
                              "pair, the link emulator on the path (needs root; implies --link "
@@ -101,23 +105,32 @@ def link_report(result: FlightResult,
     if cfg.link is None:
         return out
     model = result.link_model()
-    if result.link is None or model is None:
+    if "link_sim" not in result.link or model is None:
         return {**out, "loss_pct": None, "outages": None, "outage_s": None, "bytes": None}
-    read_ns, st = result.link
-    epoch_ns = read_ns - int(st.elapsed_s * 1e9)  # the link's time 0 on the flight's clock
+    read_ns, tcp = result.link["link_sim"]
+    epoch_ns = read_ns - int(tcp.elapsed_s * 1e9)  # the link's time 0 on the flight's clock
     spans = outages_in_flight(model.outages.spans, epoch_ns=epoch_ns, t0_ns=result.t0_ns,
                               t1_ns=result.t1_ns)
-    lost_up = st.uplink.dropped_loss + st.uplink.stalls
-    lost_down = st.downlink.dropped_loss + st.downlink.stalls
+    relays = [st for _, st in result.link.values()]
+    # TCP loses no bytes: a loss event stalls the stream; UDP drops the datagram (both
+    # counted per relayed unit: a recv() chunk or a datagram)
+    loss = {st.transport: {
+        "uplink": loss_pct(units_in=st.uplink.units_in,
+                           lost=st.uplink.dropped_loss + st.uplink.stalls),
+        "downlink": loss_pct(units_in=st.downlink.units_in,
+                             lost=st.downlink.dropped_loss + st.downlink.stalls)}
+        for st in relays}
     return {
         **out,
-        "transport": st.transport,
-        # TCP loses no bytes: a loss event stalls the stream (counted per relayed chunk)
-        "loss_pct": {"uplink": loss_pct(units_in=st.uplink.units_in, lost=lost_up),
-                     "downlink": loss_pct(units_in=st.downlink.units_in, lost=lost_down)},
+        "transport": cfg.link_transport,
+        "loss_pct": loss,
         "outages": [list(x) for x in spans],
         "outage_s": round(sum(e - s for s, e in spans), 3),
-        "bytes": {"uplink": st.uplink.bytes_out, "downlink": st.downlink.bytes_out},
+        "bytes": {"uplink": sum(st.uplink.bytes_out for st in relays),
+                  "downlink": sum(st.downlink.bytes_out for st in relays)},
+        "bytes_per_transport": {st.transport: {"uplink": st.uplink.bytes_out,
+                                               "downlink": st.downlink.bytes_out}
+                                for st in relays},
     }
 
 
@@ -209,10 +222,12 @@ def _link_text(link: dict[str, Any]) -> str:
             f"{age['p50_ms']} / p99 {age['p99_ms']} ms")
     if link["profile"] is None:
         return text
-    loss, b = link.get("loss_pct") or {}, link.get("bytes") or {}
-    return (f"{link['profile']}: {text}; loss up {loss.get('uplink')} % / down "
-            f"{loss.get('downlink')} %; {len(link.get('outages') or [])} outages, "
-            f"{link.get('outage_s')} s; {b.get('uplink')} B up, {b.get('downlink')} B down")
+    b = link.get("bytes") or {}
+    loss = "; ".join(f"{tr} loss up {x['uplink']} % / down {x['downlink']} %"
+                     for tr, x in (link.get("loss_pct") or {}).items())
+    return (f"{link['profile']} over {link.get('transport')}: {text}; {loss}; "
+            f"{len(link.get('outages') or [])} outages, {link.get('outage_s')} s; "
+            f"{b.get('uplink')} B up, {b.get('downlink')} B down")
 
 
 def loss_line(lost: LostService, t_s: float, cfg: FlightConfig) -> str:
@@ -237,7 +252,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         cfg = FlightConfig(scenario=args.scenario, mode=args.mode, duration_s=args.duration,
                            out_dir=out_dir, flavour=args.flavour, head_on_only=args.head_on,
-                           link=link, link_set=tuple(args.link_set), hosts=args.hosts)
+                           link=link, link_set=tuple(args.link_set), hosts=args.hosts,
+                           link_transport=args.link_transport)
     except ValueError as exc:
         print(f"dkb sim: {exc}", file=sys.stderr)
         return 2
