@@ -16,7 +16,13 @@ from dkb_common.flight_record import (
     series,
     summarize,
 )
-from dkb_common.sim.link_report import Percentiles, holds_report, loss_pct, outages_in_flight
+from dkb_common.sim.link_report import (
+    Percentiles,
+    holds_report,
+    loss_pct,
+    outages_in_flight,
+    union_s,
+)
 from dkb_common.wire.messages import ServiceStatus, VelocitySetpoint
 from dkb_common.wire.status import JoystickStats
 from services.argtypes import out_dir_problem, seconds_up_to
@@ -185,7 +191,7 @@ def _print_report(rep: dict[str, Any], result: FlightResult, png: Path, out_dir:
     print(f"  boundary active    {rep['boundary_active_s']} s")
     print(f"  set points         {rep['setpoints']} at {rep['setpoint_rate_hz']} Hz")
     print(f"  fail-safe holds    {_holds_text(rep, joystick_log)}")
-    held = sum(h["end_s"] - h["start_s"] for h in rep["holds"])
+    held = union_s((h["start_s"], h["end_s"]) for h in rep["holds"])
     print(f"  held               {len(rep['holds'])} times, {held:.1f} s in all (report: holds)")
     link = rep["link"]
     if link is not None:

@@ -77,6 +77,16 @@ def holds_report(timelines: Iterable[HoldTimeline], *, t0_ns: int,
     return [e for _, e in sorted(out, key=lambda x: x[0])]
 
 
+def union_s(spans: Iterable[tuple[float, float]]) -> float:
+    """Seconds covered by at least one of the spans (overlaps counted once)."""
+    total, end = 0.0, -math.inf
+    for a, b in sorted(spans):
+        if b > end:
+            total += b - max(a, end)
+            end = b
+    return total
+
+
 def outages_in_flight(spans_s: Sequence[tuple[float, float]], *, epoch_ns: int, t0_ns: int,
                       t1_ns: int) -> list[tuple[float, float]]:
     """The link's outage spans (seconds from the link's `epoch_ns`) that overlap the flight,

@@ -11,6 +11,7 @@ from dkb_common.sim.link_report import (
     holds_report,
     loss_pct,
     outages_in_flight,
+    union_s,
 )
 
 S = 1_000_000_000
@@ -85,6 +86,16 @@ def test_percentiles_in_ms() -> None:
     assert p.p99_ms == pytest.approx(99.01)
     assert Percentiles.of_ns([]).as_report() == {"n": 0, "p50_ms": None, "p99_ms": None,
                                                  "max_ms": None}
+
+
+@pytest.mark.parametrize(
+    ("spans", "want"),
+    [([], 0.0), ([(1.0, 2.0)], 1.0), ([(1.0, 3.0), (2.0, 4.0)], 3.0),
+     ([(5.0, 6.0), (1.0, 2.0), (1.5, 1.8)], 2.0), ([(0.0, 10.0), (2.0, 3.0)], 10.0)],
+)
+def test_union_s(spans: list[tuple[float, float]], want: float) -> None:
+    """Overlapping spans count once."""
+    assert union_s(spans) == pytest.approx(want)
 
 
 def test_loss_pct() -> None:
