@@ -5,13 +5,15 @@ tuple[X, ...] (a TOML array), dict[str, X] (a TOML table), and nested dataclasse
 A config dataclass validates itself in `__post_init__`, raising ValueError whose text starts
 with the field name (`"lease_ms: must be > 0"`); the loader prefixes the table path and file.
 
-A service's config class subclasses `ServiceConfig` (tables `[identity]` and `[session]` plus
-their own keys); services/registry.py maps each service name to its config class.
+A service's config class subclasses `ServiceConfig` (tables `[identity]` and `[session]`, the
+sim-only `[host_clock]` and `[vehicle_host_clock]`, plus their own keys);
+services/registry.py maps each service name to its config class.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 import tomllib
 import types
@@ -61,11 +63,31 @@ _ENDPOINT_RE = re.compile(r"[a-z0-9-]+/\S+")
 
 
 @dataclass(frozen=True, kw_only=True)
+class TlsConfig:
+    """Mutual TLS: the fleet's CA and this host's certificate and key (PEM file paths).
+
+    The one certificate serves both ways: presented when listening and when connecting.
+    The files are checked when the session is built (services/runtime.py), not here.
+    """
+
+    root_ca_certificate: str
+    certificate: str
+    private_key: str
+    verify_name_on_connect: bool = True  # the server's subjectAltNames must match its address
+
+    def __post_init__(self) -> None:
+        for name in ("root_ca_certificate", "certificate", "private_key"):
+            if not getattr(self, name).strip():
+                raise ValueError(f"{name}: empty path")
+
+
+@dataclass(frozen=True, kw_only=True)
 class SessionConfig:
     """How a service opens its Zenoh session.
 
     Without `zenoh_config_file`: a peer, multicast scouting off, Zenoh's lease (10 s).
     With it, the file's values stand except for the keys given here (None = keep the file's).
+    `[session.tls]` sets the file's TLS paths and turns on mutual TLS.
     """
 
     mode: Literal["peer", "client", "router"] | None = None
@@ -74,6 +96,7 @@ class SessionConfig:
     multicast_scouting: bool | None = None
     lease_ms: int | None = None
     zenoh_config_file: str | None = None  # a Zenoh JSON5 file to start from
+    tls: TlsConfig | None = None
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in ("peer", "client", "router"):
@@ -86,14 +109,52 @@ class SessionConfig:
             raise ValueError("connect: client mode needs at least one router endpoint")
         if self.lease_ms is not None and not 100 <= self.lease_ms <= 600_000:
             raise ValueError(f"lease_ms: {self.lease_ms} not in [100, 600000]")
+        tls_eps = [ep for ep in self.listen + self.connect if ep.startswith("tls/")]
+        if tls_eps and self.tls is None and self.zenoh_config_file is None:
+            raise ValueError(f"tls: {tls_eps[0]!r} needs [session.tls] (CA, certificate, key)")
+
+
+MAX_HOST_CLOCK_OFFSET_S = 1e6  # about 11.6 days
+MAX_HOST_CLOCK_DRIFT_PPM = 10_000.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class HostClockConfig:
+    """Sim only: the monotonic clock of a simulated separate host, from this machine's.
+
+    host_ns = mono_ns + offset_s * 1e9 + (mono_ns - epoch_ns) * drift_ppm * 1e-6; every
+    process of one simulated host gets the same table (the same `epoch_ns`, a monotonic
+    instant of this machine), so they all read one host clock. A real host leaves it out.
+    """
+
+    offset_s: float = 0.0
+    drift_ppm: float = 0.0
+    epoch_ns: int = 0
+
+    def __post_init__(self) -> None:
+        lim = MAX_HOST_CLOCK_OFFSET_S
+        if not (math.isfinite(self.offset_s) and abs(self.offset_s) <= lim):
+            raise ValueError(f"offset_s: {self.offset_s!r} not in [-{lim:g}, {lim:g}]")
+        dlim = MAX_HOST_CLOCK_DRIFT_PPM
+        if not (math.isfinite(self.drift_ppm) and abs(self.drift_ppm) <= dlim):
+            raise ValueError(f"drift_ppm: {self.drift_ppm!r} not in [-{dlim:g}, {dlim:g}]")
+        if not 0 <= self.epoch_ns < 2**63:
+            raise ValueError(f"epoch_ns: {self.epoch_ns} must be an int >= 0")
 
 
 @dataclass(frozen=True, kw_only=True)
 class ServiceConfig:
-    """Base of every service's config: identity and session, then the service's own keys."""
+    """Base of every service's config: identity and session, then the service's own keys.
+
+    `[host_clock]` (sim only) makes the service read a simulated host's clock; a base-station
+    service given `[vehicle_host_clock]` (sim only: the vehicle side's `[host_clock]`) shows
+    its vehicle clock estimate's error against it in its status.
+    """
 
     identity: ServiceIdentity
     session: SessionConfig = field(default_factory=SessionConfig)
+    host_clock: HostClockConfig | None = None
+    vehicle_host_clock: HostClockConfig | None = None
 
 
 # --------------------------------------------------------------------------- loading

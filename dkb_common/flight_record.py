@@ -4,8 +4,12 @@ The record is a msgpack stream of `[receive_ns, key, payload]` entries, the payl
 it travelled, so a flight can be replayed, decoded again and re-plotted.
 
 Every series is on the recorder's clock: each source's `stamp_ns` (its own host's clock, the
-vehicle's or the base station's) is moved by that source's offset, the smallest
-`receive_ns - stamp_ns` of the record (the minimum-delay filter, as in core/timesync.py).
+vehicle's or the base station's) is moved by that source's offset from the recorder's clock,
+found from `receive_ns - stamp_ns` (offset plus delay): its least value per second of the
+source's stamps, and a line through those, moved under the least of them (`clock_maps`). The
+line follows a host clock that drifts (100 ppm: 12 ms over a 2-minute flight), which one
+constant offset would leave spread over the flight; with equal clock rates it is the smallest
+`receive_ns - stamp_ns` of the record (`clock_offsets`).
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import msgpack
 import numpy as np
 import numpy.typing as npt
 
+from dkb_common.core.timesync import fit_line
 from dkb_common.wire.messages import (
     DecodeError,
     HapticState,
@@ -113,14 +118,53 @@ def clock_offsets(messages: Iterable[tuple[int, str, Record]]) -> dict[str, int]
     return out
 
 
+BUCKET_NS = 1_000_000_000  # stamps per least-delay point of a source's clock map
+
+
+@dataclass(frozen=True, kw_only=True)
+class ClockMap:
+    """A source's stamps on the recorder's clock: stamp + offset_ns + rate * (stamp - ref_ns)."""
+
+    offset_ns: float
+    rate: float
+    ref_ns: int
+
+    def to_recorder_ns(self, stamp_ns: int) -> int:
+        return stamp_ns + round(self.offset_ns + self.rate * (stamp_ns - self.ref_ns))
+
+
+def clock_maps(messages: Iterable[tuple[int, str, Record]]) -> dict[str, ClockMap]:
+    """Per source: the map of its stamps onto the recorder's clock (offset and rate)."""
+    least: dict[str, dict[int, tuple[int, int]]] = {}
+    for receive_ns, _, m in messages:
+        st = _stamped(m)
+        if st is None:
+            continue
+        d = receive_ns - st[1]
+        buckets = least.setdefault(st[0], {})
+        b = st[1] // BUCKET_NS
+        if b not in buckets or d < buckets[b][1]:
+            buckets[b] = (st[1], d)
+    out: dict[str, ClockMap] = {}
+    for source, buckets in least.items():
+        pts = sorted(buckets.values())
+        ref = pts[0][0]
+        line = fit_line([(float(x - ref), float(d)) for x, d in pts])
+        rate = 0.0 if line is None else line.slope
+        # under every point: the least delay, as the minimum-delay filter
+        off = min(d - rate * (x - ref) for x, d in pts)
+        out[source] = ClockMap(offset_ns=off, rate=rate, ref_ns=ref)
+    return out
+
+
 def series(messages: Iterable[tuple[int, str, Record]], *, t0_ns: int, k1: float) -> Series:
     """Split a decoded record into the series the report and the plots use.
 
     t = 0 is `t0_ns` on the recorder's clock, when every service was up; messages from before
-    are left out. Each message's stamp is moved to the recorder's clock (`clock_offsets`).
+    are left out. Each message's stamp is moved to the recorder's clock (`clock_maps`).
     """
     msgs = list(messages)
-    offsets = clock_offsets(msgs)
+    maps = clock_maps(msgs)
     tt, pos, clr, col, cmd = [], [], [], [], []
     ct, sp, act = [], [], []
     ht, pin = [], []
@@ -129,7 +173,7 @@ def series(messages: Iterable[tuple[int, str, Record]], *, t0_ns: int, k1: float
         stamped = _stamped(m)
         if stamped is None:
             continue
-        t = (stamped[1] + offsets[stamped[0]] - t0_ns) / 1e9
+        t = (maps[stamped[0]].to_recorder_ns(stamped[1]) - t0_ns) / 1e9
         if isinstance(m, SimTruth):
             tt.append(t)
             pos.append(m.position_world_m)

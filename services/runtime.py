@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 import signal
 import threading
@@ -20,7 +21,7 @@ from typing import Any, Generic, TypeVar
 
 import zenoh
 
-from dkb_common.config import ServiceIdentity, SessionConfig
+from dkb_common.config import ConfigError, HostClockConfig, ServiceIdentity, SessionConfig
 from dkb_common.core.timesync import OffsetEstimator, make_reply
 from dkb_common.wire import topology
 from dkb_common.wire.messages import (
@@ -35,7 +36,7 @@ from dkb_common.wire.messages import (
 )
 from dkb_common.wire.status import LoopStats, ServiceStats
 from dkb_common.wire.topology import CLOCK, STATUS, SVC, Topic
-from services.common.clock import MONOTONIC, Clock
+from services.common.clock import MONOTONIC, Clock, host_clock
 from services.common.lifecycle import Worker
 from services.common.rate import RateMeter
 
@@ -105,7 +106,41 @@ def _zenoh_config(cfg: SessionConfig) -> zenoh.Config:
         conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(cfg.multicast_scouting)))
     if cfg.lease_ms is not None:
         conf.insert_json5("transport/link/tx/lease", json.dumps(cfg.lease_ms))
+    if cfg.tls is not None:
+        for key, field_name in TLS_KEYS.items():
+            conf.insert_json5(f"{TLS_PREFIX}/{key}", json.dumps(getattr(cfg.tls, field_name)))
+        conf.insert_json5(f"{TLS_PREFIX}/enable_mtls", "true")
+        conf.insert_json5(f"{TLS_PREFIX}/verify_name_on_connect",
+                          json.dumps(cfg.tls.verify_name_on_connect))
+    _check_tls_files(conf, cfg)
     return conf
+
+
+TLS_PREFIX = "transport/link/tls"
+# Zenoh's TLS path keys -> the [session.tls] field that sets them
+TLS_KEYS = {
+    "root_ca_certificate": "root_ca_certificate",
+    "listen_certificate": "certificate",
+    "listen_private_key": "private_key",
+    "connect_certificate": "certificate",
+    "connect_private_key": "private_key",
+}
+
+
+def _check_tls_files(conf: zenoh.Config, cfg: SessionConfig) -> None:
+    """SessionError naming the key and the path of a TLS file that cannot be read."""
+    for key, field_name in TLS_KEYS.items():
+        path = json.loads(conf.get_json(f"{TLS_PREFIX}/{key}"))
+        if not isinstance(path, str):
+            continue
+        if cfg.tls is not None:
+            where = f"session.tls.{field_name}"
+        else:
+            where = f"session.zenoh_config_file: {cfg.zenoh_config_file}: {TLS_PREFIX}/{key}"
+        if not os.path.isfile(path):
+            raise SessionError(f"{where}: {path}: no such file")
+        if not os.access(path, os.R_OK):
+            raise SessionError(f"{where}: {path}: not readable by this user")
 
 
 def probe_config(cfg: SessionConfig) -> zenoh.Config:
@@ -375,6 +410,16 @@ class Loop:
 # --------------------------------------------------------------------------- service
 
 
+def service_clock(cfg: HostClockConfig | None) -> Clock:
+    """The clock a service reads: this host's, or (sim only) a simulated host's."""
+    if cfg is None:
+        return MONOTONIC
+    try:
+        return host_clock(offset_s=cfg.offset_s, drift_ppm=cfg.drift_ppm, epoch_ns=cfg.epoch_ns)
+    except ValueError as e:
+        raise ConfigError(f"host_clock.{e}") from None
+
+
 class Service:
     """One service process: `publisher`, `subscribe_latest`, `subscribe`, `every`, `run`."""
 
@@ -385,10 +430,12 @@ class Service:
         *,
         clock: Clock | None = None,
         session: zenoh.Session | None = None,
+        host_clock: HostClockConfig | None = None,
     ) -> None:
+        """`clock` (tests) wins; else the simulated host's `host_clock`; else MONOTONIC."""
         self.identity = identity
         self.session_config = session_config
-        self.clock: Clock = clock or MONOTONIC
+        self.clock: Clock = clock or service_clock(host_clock)
         self.stop_event = threading.Event()
         self.log = logging.getLogger(f"dkb.{identity.name}")
         self.warn = RateLimitedLog(self.log)

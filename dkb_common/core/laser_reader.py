@@ -2,8 +2,18 @@
 
 A reader runs one connection (a session) at a time: open, PP, TM clock sync, MD stream. Here:
 which steps to request, when to re-sync the sensor clock, how a failure is counted, how long
-to wait before the next attempt, and how a scan becomes a RangeScan. The service
+to wait before the next attempt, how scan times follow the sensor clock's drift
+(`LaserClock`), and how a scan becomes a RangeScan. The service
 (services/onboard/sensor_publisher.py) moves the bytes and calls these.
+
+Drift. A TM exchange maps the sensor timer to the host clock at one instant; a sensor timer
+that runs 3000 ppm fast moves 3 ms a second away from that map, and a re-sync stops the
+stream. Like the URG driver, which follows the offset with every scan, `LaserClock` follows
+it from the arrivals: the receive time minus the timer is the offset plus the scan's delay
+(sweep and transfer, constant) plus jitter (never negative), so its lower envelope (the least
+value per `bucket_ms` of sensor time) runs along the offset. A least-squares line through the
+envelope gives offset and rate at once; the TM map gives the delay, once: stamp = envelope at
+the scan's timer minus the delay. Without a TM map (passive) the delay counts as 0, as before.
 """
 
 from __future__ import annotations
@@ -15,11 +25,14 @@ from enum import Enum
 import numpy as np
 import numpy.typing as npt
 
-from dkb_common.protocols.scip import ScipError, ScipScan, SensorParams
+from dkb_common.core.timesync import Line, fit_line
+from dkb_common.protocols.scip import ClockMap, ScipError, ScipScan, SensorParams
 from dkb_common.wire.messages import RangeScan
 
 F64 = npt.NDArray[np.float64]
 MAX_ERROR_CHARS = 200
+LINE_BUCKETS = 3  # complete envelope buckets a line is fitted through
+SETTLED_BUCKETS = 6  # complete envelope buckets before a TM map's delay is final
 
 
 class Failure(Enum):
@@ -58,6 +71,7 @@ class ReaderState:
     stream_started_ns: int | None = None  # when the stream last (re)started after a sync
     scans: int = 0
     publish_errors: int = 0
+    future_stamps: int = 0  # scans stamped later than they were read
     last_error: str | None = None
 
     @property
@@ -115,8 +129,10 @@ def on_stream_started(state: ReaderState, now_ns: int) -> ReaderState:
     return replace(state, stream_started_ns=now_ns)
 
 
-def on_published(state: ReaderState) -> ReaderState:
-    return replace(state, scans=state.scans + 1, streamed=True)
+def on_published(state: ReaderState, *, stamp_ns: int = 0, receive_ns: int = 0) -> ReaderState:
+    """A scan went out; one stamped after it was read (`receive_ns`) is counted."""
+    return replace(state, scans=state.scans + 1, streamed=True,
+                   future_stamps=state.future_stamps + (stamp_ns > receive_ns))
 
 
 def on_publish_error(state: ReaderState) -> ReaderState:
@@ -159,6 +175,85 @@ def backoff_s(failures: int, base_s: float, max_s: float) -> float:
 def retry_delay_s(state: ReaderState, *, base_s: float, max_s: float) -> float:
     """The wait before the next session."""
     return backoff_s(state.failures, base_s, max_s)
+
+
+# --------------------------------------------------------------------------- sensor clock
+
+
+@dataclass(frozen=True, kw_only=True)
+class LaserClock:
+    """The sensor timer's map to the host clock, following its drift from scan arrivals.
+
+    `envelope`: per bucket of `bucket_ms` sensor time, the (timer ms, least receive - timer
+    ns) seen, the last `buckets` of them; `delay_ns`: receive minus measurement, from the
+    TM map (None: passive, or not known yet); `anchor`: a TM map whose delay is still to be
+    found (once the envelope has a line).
+    """
+
+    bucket_ms: int = 500
+    buckets: int = 60  # 30 s of sensor time
+    envelope: tuple[tuple[int, int], ...] = ()
+    delay_ns: int | None = None
+    anchor: ClockMap | None = None
+    line: Line | None = None  # envelope line: receive - timer (ns) against timer (ms)
+
+    def __post_init__(self) -> None:
+        if self.bucket_ms < 1:
+            raise ValueError(f"bucket_ms: must be >= 1, got {self.bucket_ms}")
+        if self.buckets < 2:
+            raise ValueError(f"buckets: must be >= 2, got {self.buckets}")
+
+    @property
+    def skew_ppm(self) -> float | None:
+        """How much faster the sensor timer runs than the host clock (None: not known)."""
+        if self.line is None:
+            return None
+        return (1e6 / (1e6 + self.line.slope) - 1.0) * 1e6
+
+
+def laser_clock_synced(lc: LaserClock, clock_map: ClockMap) -> LaserClock:
+    """A TM exchange gave `clock_map`: its delay is found from the envelope (now or later)."""
+    return _resolve(replace(lc, anchor=clock_map))
+
+
+def _resolve(lc: LaserClock) -> LaserClock:
+    """Find the delay of a pending TM map from the line; final once the line is made of
+    SETTLED_BUCKETS complete buckets (before, found again from each new line)."""
+    if lc.anchor is None or lc.line is None:
+        return lc
+    # the envelope at the TM reference, minus the host time TM gives it: the scan delay
+    x = lc.anchor.sensor_ref_ms
+    delay = round(lc.line.at(x) + x * 1e6 - lc.anchor.host_ref_ns)
+    settled = len(lc.envelope) - 1 >= SETTLED_BUCKETS
+    return replace(lc, delay_ns=delay, anchor=None if settled else lc.anchor)
+
+
+def laser_clock_stamp(
+    lc: LaserClock, sensor_ms: int, receive_ns: int, *, mapped_ns: int
+) -> tuple[int, LaserClock]:
+    """Host time of the scan at unwrapped timer `sensor_ms`, read at `receive_ns`, and the next
+    clock; `mapped_ns` is the TM (or passive) map's stamp, used until the envelope has a line."""
+    residual = receive_ns - sensor_ms * 1_000_000
+    env = list(lc.envelope)
+    if env and sensor_ms < env[-1][0]:
+        env = []  # the timer went back: another sensor, or it restarted
+    if env and sensor_ms // lc.bucket_ms == env[-1][0] // lc.bucket_ms:
+        if residual < env[-1][1]:
+            env[-1] = (sensor_ms, residual)
+    else:
+        env.append((sensor_ms, residual))
+    env = env[-lc.buckets:]
+    done = env[:-1]  # complete buckets only: the current one's least may still fall
+    line = fit_line([(float(x), float(r)) for x, r in done]) if len(done) >= LINE_BUCKETS else None
+    lc = _resolve(replace(lc, envelope=tuple(env), line=line))
+    if line is None or (lc.anchor is not None and lc.delay_ns is None):
+        return mapped_ns, lc
+    # +0.5 ms: the middle of the timer's 1 ms tick, as the TM map's stamps (passive: none)
+    if lc.delay_ns is None:  # passive: the envelope itself, moved under every bucket's least
+        below = max(line.at(x) - r for x, r in done)
+        return min(receive_ns, round(line.at(sensor_ms) - below) + sensor_ms * 1_000_000), lc
+    x = sensor_ms + 0.5
+    return round(line.at(x) + x * 1e6) - lc.delay_ns, lc
 
 
 # --------------------------------------------------------------------------- to the wire

@@ -33,6 +33,8 @@ _HZ = Float(0.0, 1e6)
 _MS = Float(0.0, 1e12)
 _OPT_MS = Optional(Float(0.0, 1e12))
 _TEXT = Str(max_len=1024)
+_OPT_SIGNED_MS = Optional(Float(-1e12, 1e12))
+_OPT_PPM = Optional(Float(-1e6, 1e6))
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -71,6 +73,12 @@ class ClockStats(Record):
     uncertainty_ms: float | None = field(metadata=spec(_OPT_MS))
     samples: int = field(metadata=spec(_COUNT))
     syncs: int = field(metadata=spec(_COUNT))
+    # the vehicle clock's rate against this one's, as estimated; None: not known yet
+    drift_ppm: float | None = field(default=None, metadata=spec(_OPT_PPM))
+    # sim only, with the vehicle's host clock in the config: estimate minus true offset, now
+    # and the largest |error| since the start-up exchanges; None: no truth or no estimate
+    offset_error_ms: float | None = field(default=None, metadata=spec(_OPT_SIGNED_MS))
+    offset_error_max_ms: float | None = field(default=None, metadata=spec(_OPT_MS))
 
 
 class ServiceStats(Record):
@@ -147,6 +155,10 @@ class LaserStats(Record):
     clock_rtt_ms: float | None = field(metadata=spec(_OPT_MS))  # of the TM map in use
     clock_syncs: int = field(metadata=spec(_COUNT))
     last_error: str | None = field(metadata=spec(Optional(_TEXT)))
+    # the sensor timer's rate against the host clock, as tracked from scan arrivals
+    clock_skew_ppm: float | None = field(default=None, metadata=spec(_OPT_PPM))
+    # scans stamped later than they were read (a clock map gone stale); published anyway
+    future_stamps: int = field(default=0, metadata=spec(_COUNT))
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -307,6 +319,10 @@ class LinkDirectionStats(Record):
     queue_depth: int = field(metadata=spec(_COUNT))  # units waiting for their delivery time
     queued_bytes: int = field(metadata=spec(_COUNT))
     state: str = field(metadata=spec(_LINK_STATE))  # bad: the Gilbert-Elliott bad state
+    # one-way delay of the units handed over (TCP: order kept, so a unit waits for the one
+    # before it), least and median of the last 4096; None before the first
+    delay_min_ms: float | None = field(default=None, metadata=spec(Optional(Float(0.0, 1e9))))
+    delay_p50_ms: float | None = field(default=None, metadata=spec(Optional(Float(0.0, 1e9))))
 
 
 _LINK_DIRECTION = NestedOne((LinkDirectionStats,), optional=False)

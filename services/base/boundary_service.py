@@ -53,7 +53,7 @@ from dkb_common.wire.topology import BOUNDARY, CMD_VELOCITY, SCAN, STATE
 from services.common.lifecycle import Worker
 from services.common.rate import RateMeter
 from services.common.vehicle_clock import VehicleClock
-from services.runtime import Service
+from services.runtime import Service, service_clock
 
 TIMER_AFTER_PERIODS = 1.5  # the timer publishes once no laser scan triggered for this long
 
@@ -110,7 +110,7 @@ class BoundaryConfig(ServiceConfig):
     publish_hz: float = 35.0
     compensate: bool = True
     extra_latency_ms: float | None = None  # None: measured RTT / 2 + one set-point period
-    clock_sync_period_s: float = 1.0
+    clock_sync_period_s: float = 0.2
     scan_stale_ms: float | None = None  # None: the scan topic's limit
 
     def __post_init__(self) -> None:
@@ -159,7 +159,10 @@ class BoundaryNode:
         self.out = svc.publisher(BOUNDARY)
         self.state_in = svc.subscribe_latest(STATE)
         self.scan_in = svc.subscribe(SCAN, self._on_scan)
-        self.vehicle_clock = VehicleClock(svc, cfg.clock_sync_period_s)
+        truth = cfg.vehicle_host_clock  # sim only: the estimate's error in the status
+        self.vehicle_clock = VehicleClock(
+            svc, cfg.clock_sync_period_s,
+            truth=None if truth is None else service_clock(truth))
         self.worker = Worker("boundary:publish", self._work, svc.stop_event)
         svc.set_stats(self.stats)
 
@@ -270,5 +273,5 @@ class BoundaryNode:
 
 
 def run_boundary(cfg: BoundaryConfig) -> int:
-    with Service(cfg.identity, cfg.session) as svc:
+    with Service(cfg.identity, cfg.session, host_clock=cfg.host_clock) as svc:
         return BoundaryNode(cfg, svc).run()

@@ -53,7 +53,7 @@ from services.common.clock import Clock
 from services.common.rate import RateMeter
 from services.common.vehicle_clock import STARTUP_SYNCS, VehicleClock
 from services.drivers.haptic import HapticDevice, UdpHapticDevice
-from services.runtime import Service
+from services.runtime import Service, service_clock
 
 TICK_STATS_EVERY = 1000  # ticks between updates of the tick-time percentiles
 
@@ -97,7 +97,7 @@ class JoystickConfig(ServiceConfig):
     loop_hz: float = 1000.0
     haptic_hz: float = 100.0
     device: DeviceConfig
-    clock_sync_period_s: float = 1.0
+    clock_sync_period_s: float = 0.2
 
     def __post_init__(self) -> None:
         for name in ("k1", "k2"):
@@ -170,7 +170,10 @@ class JoystickNode:
         self.state_in = svc.subscribe_latest(STATE)
         self.boundary_in = svc.subscribe(BOUNDARY, self._on_boundary)
         self.loop = svc.every(cfg.loop_hz, self.tick, name="tick")
-        self.vehicle_clock = VehicleClock(svc, cfg.clock_sync_period_s)
+        truth = cfg.vehicle_host_clock  # sim only: the estimate's error in the status
+        self.vehicle_clock = VehicleClock(
+            svc, cfg.clock_sync_period_s,
+            truth=None if truth is None else service_clock(truth))
         svc.set_stats(self.stats)
 
     # boundary (Zenoh's thread): decode once, prepare once
@@ -317,6 +320,6 @@ class JoystickNode:
 
 
 def run_joystick(cfg: JoystickConfig) -> int:
-    with Service(cfg.identity, cfg.session) as svc:
+    with Service(cfg.identity, cfg.session, host_clock=cfg.host_clock) as svc:
         device = DEVICE_KINDS[cfg.device.kind](cfg.device, svc.clock)
         return JoystickNode(cfg, svc, device).run()

@@ -1,10 +1,14 @@
-"""The one `Clock` type: monotonic nanoseconds and a stoppable wait. Tests pass `FakeClock`."""
+"""The one `Clock` type: monotonic nanoseconds and a stoppable wait. Tests pass `FakeClock`;
+a simulated separate host reads a `SkewedClock`."""
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from typing import Protocol
+
+MAX_DRIFT_PPM = 10_000.0  # a simulated host clock's drift limit
 
 
 class Clock(Protocol):
@@ -52,3 +56,63 @@ class FakeClock:
     def wait_until_ns(self, deadline_ns: int, stop: threading.Event) -> None:
         with self._lock:
             self._now = max(self._now, deadline_ns)
+
+
+class SkewedClock:
+    """The monotonic clock of a simulated separate host: offset and drift from this one's.
+
+    host_ns = mono_ns + offset_ns + (mono_ns - epoch_ns) * drift_ppm * 1e-6, where mono_ns is
+    this machine's monotonic clock and `epoch_ns` a monotonic instant every process of the
+    simulated host shares, so that they all read the same host clock. Sim only: a real host
+    has its own clock and uses `MONOTONIC`.
+    """
+
+    def __init__(self, *, offset_ns: int, drift_ppm: float, epoch_ns: int) -> None:
+        if not (math.isfinite(drift_ppm) and abs(drift_ppm) <= MAX_DRIFT_PPM):
+            raise ValueError(f"drift_ppm: {drift_ppm!r} not in [-{MAX_DRIFT_PPM}, "
+                             f"{MAX_DRIFT_PPM}]")
+        if epoch_ns < 0:
+            raise ValueError(f"epoch_ns: must be >= 0, got {epoch_ns}")
+        self.offset_ns = int(offset_ns)
+        self.drift_ppm = float(drift_ppm)
+        self.epoch_ns = int(epoch_ns)
+        self._rate = self.drift_ppm * 1e-6
+        now = self.now_ns()
+        if now < 0:
+            raise ValueError(
+                f"offset_s: {self.offset_ns / 1e9:g} puts the host clock before 0 "
+                f"(it would read {now} ns; this machine's monotonic clock is at "
+                f"{time.monotonic_ns()} ns)"
+            )
+
+    def at_mono_ns(self, mono_ns: int) -> int:
+        """This host clock when the machine's monotonic clock reads `mono_ns`."""
+        return mono_ns + self.offset_ns + round((mono_ns - self.epoch_ns) * self._rate)
+
+    def mono_at_ns(self, host_ns: int) -> int:
+        """The machine's monotonic time when this host clock reads `host_ns` (the inverse)."""
+        return self.epoch_ns + math.ceil((host_ns - self.offset_ns - self.epoch_ns)
+                                         / (1.0 + self._rate))
+
+    def now_ns(self) -> int:
+        return self.at_mono_ns(time.monotonic_ns())
+
+    def wait_until_ns(self, deadline_ns: int, stop: threading.Event) -> None:
+        remaining = self.mono_at_ns(deadline_ns) - time.monotonic_ns()
+        if remaining > 0:
+            stop.wait(remaining / 1e9)
+
+
+def host_clock(*, offset_s: float, drift_ppm: float, epoch_ns: int) -> Clock:
+    """The clock a host with this offset and drift reads (`MONOTONIC` when both are 0)."""
+    if offset_s == 0.0 and drift_ppm == 0.0:
+        return MONOTONIC
+    return SkewedClock(offset_ns=round(offset_s * 1e9), drift_ppm=drift_ppm, epoch_ns=epoch_ns)
+
+
+def true_offset_ns(local: Clock, remote: Clock, local_ns: int) -> int:
+    """remote - local at the instant `local` reads `local_ns`, both clocks of this machine
+    (MONOTONIC or SkewedClock): what an offset estimate should find (sim only)."""
+    mono = local.mono_at_ns(local_ns) if isinstance(local, SkewedClock) else local_ns
+    remote_ns = remote.at_mono_ns(mono) if isinstance(remote, SkewedClock) else mono
+    return remote_ns - local_ns

@@ -10,11 +10,14 @@ from typing import Protocol
 
 from dkb_common.core.timesync import OffsetEstimate, OffsetEstimator
 from dkb_common.wire.status import ClockStats
-from services.common.clock import Clock
+from services.common.clock import Clock, true_offset_ns
 
 SYNC_POLL_HZ = 10.0  # the clock loop's rate; exchanges happen every period_s
-STARTUP_SYNCS = 4  # exchanges made back to back at start (one per clock loop tick)
+STARTUP_SYNCS = 20  # exchanges made back to back at start (one per clock loop tick): the
+# estimate a flight starts on has seen 20 round trips (2 s on a quiet link)
 RTT_WINDOW = 9  # round trips the median is taken over
+WINDOW = 256  # exchanges the estimator keeps (about 50 s at the default 0.2 s period)
+MAX_AGE_NS = 120_000_000_000
 
 
 class SyncingService(Protocol):
@@ -39,12 +42,17 @@ class VehicleClock:
     exchanges.
     """
 
-    def __init__(self, svc: SyncingService, period_s: float) -> None:
+    def __init__(self, svc: SyncingService, period_s: float, *,
+                 truth: Clock | None = None) -> None:
+        """`truth` (sim only): the vehicle's host clock, for the estimate's error in stats."""
         self.svc = svc
         self.period_ns = int(period_s * 1e9)
-        self.estimator = OffsetEstimator()
+        # a long window: the rate is fitted over it, so drift does not age the estimate
+        self.estimator = OffsetEstimator(window=WINDOW, max_age_ns=MAX_AGE_NS)
         self.estimate: OffsetEstimate | None = None
         self.syncs = 0
+        self.truth = truth
+        self.error_max_ns: int | None = None  # largest |error| once ready
         self._rtts_ns: deque[int] = deque(maxlen=RTT_WINDOW)
         self._last_ns: int | None = None
         svc.every(SYNC_POLL_HZ, self._tick, name="clock")
@@ -65,6 +73,7 @@ class VehicleClock:
         if est is None:
             return ClockStats(synced=False, offset_ms=None, rtt_ms=None, uncertainty_ms=None,
                               samples=0, syncs=self.syncs)
+        err, err_max = self.error_at_ns(self.svc.clock.now_ns()), self.error_max_ns
         return ClockStats(
             synced=True,
             offset_ms=est.offset_ns / 1e6,
@@ -72,9 +81,13 @@ class VehicleClock:
             uncertainty_ms=est.uncertainty_ns / 1e6,
             samples=est.samples,
             syncs=self.syncs,
+            drift_ppm=est.drift_ppm if est.drift_ppm != 0.0 else None,
+            offset_error_ms=None if err is None else err / 1e6,
+            offset_error_max_ms=None if err_max is None else err_max / 1e6,
         )
 
     def _tick(self, now_ns: int) -> None:
+        self._note_error(self.svc.clock.now_ns())
         due = self._last_ns is None or self.syncs < STARTUP_SYNCS or (
             now_ns - self._last_ns >= self.period_ns
         )
@@ -86,4 +99,19 @@ class VehicleClock:
         if self.svc.sync_clock(self.estimator):
             self.syncs += 1
             self._rtts_ns.append(clock.now_ns() - t0)
-        self.estimate = self.estimator.estimate(clock.now_ns())
+        now = clock.now_ns()
+        self.estimate = self.estimator.estimate(now)
+        self._note_error(now)
+
+    def _note_error(self, now_ns: int) -> None:
+        err = self.error_at_ns(now_ns)
+        if err is not None and self.ready:
+            self.error_max_ns = max(abs(err), self.error_max_ns or 0)
+
+    def error_at_ns(self, local_ns: int) -> int | None:
+        """Sim only: the estimate's vehicle time at `local_ns` minus the true one (None: no
+        truth or no estimate)."""
+        est = self.estimate
+        if self.truth is None or est is None:
+            return None
+        return est.offset_at_ns(local_ns) - true_offset_ns(self.svc.clock, self.truth, local_ns)

@@ -1,14 +1,17 @@
 """SCIP 2.0 client driver for Hokuyo laser scanners over TCP or a serial line.
 
 `ScipClient` and its transports are `Link`s: `open()` (or `with`) connects and brings the
-sensor to idle, `close()` stops a stream and disconnects.
+sensor to idle, `close()` stops a stream and disconnects. Scan times follow the sensor timer's
+drift from the arrivals (`dkb_common.core.laser_reader.LaserClock`), anchored by TM syncs.
 """
 
 from __future__ import annotations
 
 import socket
+from dataclasses import replace
 from typing import Any, Protocol
 
+from dkb_common.core.laser_reader import LaserClock, laser_clock_stamp, laser_clock_synced
 from dkb_common.protocols.scip import (
     ClockMap,
     ClockSample,
@@ -168,10 +171,16 @@ class ScipClient(LinkBase):
         self.errors = 0  # frames dropped for bad checksums, garbage or wrong format
         self.sensor_params: SensorParams | None = None
         self._sensor_clock = SensorClock()
+        self._laser_clock = LaserClock()
         self._transport: Transport | None = None
         self._splitter = FrameSplitter()
         self._frames: list[tuple[bytes, int]] = []
         self._stream: StreamRequest | None = None
+
+    @property
+    def skew_ppm(self) -> float | None:
+        """The sensor timer's rate against the host clock, as tracked (None: not yet)."""
+        return self._laser_clock.skew_ppm
 
     @property
     def clock_map(self) -> ClockMap | None:
@@ -303,6 +312,7 @@ class ScipClient(LinkBase):
             self._command("TM2")
         clock_map = estimate_clock(taken)
         self._sensor_clock = SensorClock.synced(clock_map)
+        self._laser_clock = laser_clock_synced(self._laser_clock, clock_map)
         return clock_map
 
     def start_stream(
@@ -363,6 +373,11 @@ class ScipClient(LinkBase):
             except ScipError:
                 self.errors += 1
                 continue
+            unwrapped = self._sensor_clock.last_sensor_ms
+            assert unwrapped is not None  # set by every stamp
+            stamp_ns, self._laser_clock = laser_clock_stamp(
+                self._laser_clock, unwrapped, receive_ns, mapped_ns=scan.stamp_ns)
+            scan = replace(scan, stamp_ns=stamp_ns)
             if req.count and scan.remaining == 0:
                 self._stream = None  # the sensor is idle after the last requested scan
             return scan

@@ -1,9 +1,11 @@
 """`sensor_publisher`: SCIP 2.0 laser scanners -> `RangeScan` on `scan/<sensor_id>`.
 
 One reader worker per `[[laser]]`: open, PP, TM clock sync, MD stream; each scan is
-published stamped with its measurement time (ScipScan.stamp_ns, this host's monotonic clock)
-and the sensor's mounting. A lost or stalled link is logged, counted and retried with
-exponential backoff; the other lasers keep publishing. The decisions (steps, clock re-sync,
+published stamped with its measurement time (ScipScan.stamp_ns, this host's clock: the TM
+map carried along the sensor timer's drift, which the client follows from the arrivals) and
+the sensor's mounting. A scan stamped after it was read is counted (`future_stamps`). A lost
+or stalled link is logged, counted and retried with exponential backoff; the other lasers
+keep publishing. The decisions (steps, clock re-sync,
 failure accounting, back-off, the RangeScan) are dkb_common/core/laser_reader.py.
 """
 
@@ -149,6 +151,7 @@ class LaserReader:
         self.offset = np.array(cfg.mount_offset_m, dtype=np.float64)
         self.state = ReaderState()  # replaced (never mutated) by the worker only
         self.rate = RateMeter(RATE_WINDOW_SCANS)  # a new one per session
+        self.skew_ppm: float | None = None  # the sensor timer's, as the client tracks it
         self._client: ScipClient | None = None
         self._client_errors_done = 0  # bad frames counted by clients already closed
         self._lock = threading.Lock()
@@ -179,6 +182,8 @@ class LaserReader:
             clock_rtt_ms=None if st.clock_rtt_ns is None else st.clock_rtt_ns / 1e6,
             clock_syncs=st.clock_syncs,
             last_error=st.last_error,
+            clock_skew_ppm=self.skew_ppm,
+            future_stamps=st.future_stamps,
         )
 
     # -- the worker
@@ -288,7 +293,9 @@ class LaserReader:
                                        f"{cfg.sensor_id}: publish failed: {e}",
                                        clock.now_ns())
                 continue
-            self.state = on_published(self.state)
+            self.state = on_published(self.state, stamp_ns=scan.stamp_ns,
+                                      receive_ns=scan.receive_ns)
+            self.skew_ppm = client.skew_ppm
             self.rate.mark(scan.stamp_ns)
 
 
@@ -296,7 +303,7 @@ class LaserReader:
 
 
 def run_sensor_publisher(cfg: SensorPublisherConfig) -> int:
-    with Service(cfg.identity, cfg.session) as svc:
+    with Service(cfg.identity, cfg.session, host_clock=cfg.host_clock) as svc:
         readers = [
             LaserReader(
                 lz,

@@ -424,7 +424,7 @@ class VelocityExecutor:
 
 
 def run_velocity_executor(cfg: VelocityExecutorConfig) -> int:
-    with Service(cfg.identity, cfg.session) as svc:
+    with Service(cfg.identity, cfg.session, host_clock=cfg.host_clock) as svc:
         link = MavlinkLink(
             cfg.mavlink_url,
             baud=cfg.baud,

@@ -206,7 +206,7 @@ def run_laser_sim(cfg: LaserSimConfig) -> int:
         max_extrapolation_s=cfg.max_extrapolation_s,
     )
     rest = start_pose(world)
-    with Service(cfg.identity, cfg.session) as svc:
+    with Service(cfg.identity, cfg.session, host_clock=cfg.host_clock) as svc:
         truth = svc.subscribe_latest(SIM_TRUTH)
         counts = _SourceCounts()
 

@@ -24,9 +24,11 @@ import heapq
 import itertools
 import selectors
 import socket
+import statistics
 import sys
 import threading
 import tomllib
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -39,6 +41,7 @@ from services.common.lifecycle import LinkBase, Worker
 from services.runtime import Service
 
 IDLE_WAIT_S = 0.5  # longest wait of a worker with nothing due (it also wakes on close)
+DELAY_WINDOW = 4096  # delays kept per direction for the median in the status
 RECV_BYTES = 65536  # one TCP unit is at most this (one recv)
 SEND_TIMEOUT_S = 2.0  # a peer that does not read for this long loses its connection
 CONNECT_TIMEOUT_S = 2.0  # connecting to the target
@@ -77,6 +80,8 @@ class _Scheduler:
         self._bytes_out = 0
         self._stalled_s = 0.0
         self._queued_bytes = 0
+        self._delay_min_s: float | None = None
+        self._delays_s: deque[float] = deque(maxlen=DELAY_WINDOW)
 
     def offer(self, size: int, *, stream: bool, deliver: Action) -> float | None:
         """Hand one unit to the model and schedule `deliver` at its fate's time(s); the
@@ -100,6 +105,10 @@ class _Scheduler:
                     continue
                 self._push(at, size, deliver)
                 last = at
+            if last is not None:
+                d = last - t
+                self._delays_s.append(d)
+                self._delay_min_s = d if self._delay_min_s is None else min(self._delay_min_s, d)
             self.cond.notify_all()
             return last
 
@@ -148,6 +157,8 @@ class _Scheduler:
                 dropped_outage=self._drops[Drop.OUTAGE], stalls=self._dir.stalls,
                 stalled_s=self._stalled_s,
                 queue_depth=sum(1 for e in self._heap if e[2]), queued_bytes=self._queued_bytes,
+                delay_min_ms=None if self._delay_min_s is None else self._delay_min_s * 1e3,
+                delay_p50_ms=statistics.median(self._delays_s) * 1e3 if self._delays_s else None,
                 state=state,
             )
 

@@ -243,7 +243,7 @@ def run_vehicle_sim(cfg: VehicleSimConfig) -> int:
             d = max(0.0, d + float(rng.normal(0.0, cfg.sonar_noise_m)))
         return d
 
-    with Service(cfg.identity, cfg.session) as svc:
+    with Service(cfg.identity, cfg.session, host_clock=cfg.host_clock) as svc:
         emu = AutopilotEmulator(emu_cfg, clock=svc.clock, range_provider=sonar_range)
         truth_out = svc.publisher(SIM_TRUTH)
         collisions = [0, 0]  # episodes, and 1 while in collision (truth thread only writes)

@@ -147,6 +147,9 @@ def test_joystick_stats_text() -> None:
         "        uncertainty_ms: -",
         "        samples: 15",
         "        syncs: 15",
+        "        drift_ppm: -",
+        "        offset_error_ms: -",
+        "        offset_error_max_ms: -",
         "    tick_us_p50: 158.2",
         "    tick_us_p99: 1808",
         "    tick_us_max: -",
@@ -286,7 +289,9 @@ def test_json_entry_is_complete() -> None:
     assert set(stats) == {f.name for f in dataclasses.fields(JoystickStats)}
     assert stats["fail_safe_counts"] == [["vehicle clock not synced", 1], ["boundary stale", 1]]
     assert stats["clock"] == {"synced": True, "offset_ms": 0.314, "rtt_ms": 2.084,
-                              "uncertainty_ms": None, "samples": 15, "syncs": 15}
+                              "uncertainty_ms": None, "samples": 15, "syncs": 15,
+                              "drift_ppm": None, "offset_error_ms": None,
+                              "offset_error_max_ms": None}
     assert stats["fail_safe"] == "" and stats["tick_us_max"] is None
     assert json_entry(Answer()) == {"alive": True}
     assert json_entry(Answer(error="bad")) == {"alive": True, "error": "bad"}

@@ -165,8 +165,68 @@ def test_reply_round_trip() -> None:
     assert e is not None and e.rtt_ns == 20 and e.offset_ns == 7_990
 
 
-@pytest.mark.parametrize("kwargs", [{"window": 0}, {"max_age_ns": 0}, {"max_drift_ppm": -1.0}])
+@pytest.mark.parametrize("kwargs", [{"window": 0}, {"max_age_ns": 0}, {"max_drift_ppm": -1.0},
+                                    {"max_rate_ppm": 0.0}])
 def test_estimator_rejects_bad_settings(kwargs: dict[str, float]) -> None:
     """Bad window, age or drift settings are refused with the parameter's name."""
     with pytest.raises(ValueError, match=next(iter(kwargs))):
         OffsetEstimator(**kwargs)  # type: ignore[arg-type]
+
+
+def _jittery_run(skew: float, *, seconds: int, up_ns: int, down_ns: int, seed: int = 3,
+                 jitter_ns: int = 2 * MS, **kwargs: float) -> list[tuple[int, int, int]]:
+    """One exchange a second against a drifting remote, with jitter and 5 % spikes of 150 ms
+    in each direction; (now, estimate error, uncertainty) after each."""
+    import random
+
+    rng = random.Random(seed)
+    est = OffsetEstimator(window=64, max_age_ns=120_000 * MS,  # type: ignore[arg-type]
+                          **{"max_rate_ppm": max(500.0, 2e6 * abs(skew)), **kwargs})
+    remote = FakeClock(1_000_000 * MS, skew=skew)
+    out = []
+    for i in range(seconds):
+        up = up_ns + rng.randrange(0, jitter_ns) + (150 * MS if rng.random() < 0.05 else 0)
+        down = down_ns + rng.randrange(0, jitter_ns) + (150 * MS if rng.random() < 0.05 else 0)
+        exchange(est, remote, i * 1_000 * MS, up, down, 50_000)
+        now = i * 1_000 * MS + 500 * MS
+        e = est.estimate(now)
+        assert e is not None
+        out.append((now, e.to_remote_ns(now) - remote.at(now), e.uncertainty_ns))
+    return out
+
+
+@pytest.mark.parametrize("jitter_ms", [2, 10])
+@pytest.mark.parametrize("skew", [100e-6, -100e-6, 1000e-6])
+@pytest.mark.parametrize(("up_ms", "down_ms"), [(40, 40), (50, 30), (30, 50)])
+def test_drift_is_fitted_and_followed(skew: float, up_ms: int, down_ms: int,
+                                      jitter_ms: int) -> None:
+    """Once the window holds 30 exchanges (the least jitter of each direction among them is
+    what is left), the error stays within 1 ms + half the asymmetry and within the reported
+    uncertainty + half the asymmetry."""
+    run = _jittery_run(skew, seconds=180, up_ns=up_ms * MS, down_ns=down_ms * MS,
+                       jitter_ns=jitter_ms * MS)
+    half_asym = abs(up_ms - down_ms) * MS / 2
+    late = run[30:]
+    assert max(abs(err) for _, err, _ in late) <= 1 * MS + half_asym
+    assert all(abs(err) <= unc + half_asym for _, err, unc in late)
+
+
+def test_drift_estimate_and_extrapolation() -> None:
+    """The estimate carries the rate: to_remote_ns a second later is still right."""
+    est = OffsetEstimator(window=64, max_age_ns=None)
+    remote = FakeClock(7 * MS, skew=200e-6)
+    for i in range(30):
+        exchange(est, remote, i * 1_000 * MS, 1 * MS, 1 * MS, 0)
+    e = est.estimate(30_000 * MS)
+    assert e is not None and e.drift_ppm == pytest.approx(200.0, abs=1.0)
+    later = 31_000 * MS
+    assert e.to_remote_ns(later) == pytest.approx(remote.at(later), abs=20_000)
+    assert e.to_local_ns(remote.at(later)) == pytest.approx(later, abs=20_000)
+
+
+def test_without_the_fit_an_old_best_sample_goes_stale() -> None:
+    """What the fit is for: the minimum-RTT choice alone (fit disabled) strays past 1 ms +
+    half the asymmetry under 100 ppm over a link with 10 ms of jitter each way."""
+    run = _jittery_run(100e-6, seconds=180, up_ns=50 * MS, down_ns=30 * MS,
+                       jitter_ns=10 * MS, rate_span_ns=10**15)
+    assert max(abs(err) for _, err, _ in run[30:]) > 1 * MS + 10 * MS

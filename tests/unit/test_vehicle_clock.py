@@ -93,3 +93,34 @@ def test_a_failed_exchange_counts_nothing() -> None:
     svc.answering = True
     svc.tick(100.0)
     assert vc.syncs == 1 and vc.rtt_ns() == RTT_NS
+
+
+class AsymmetricVehicle(FakeVehicle):
+    """Exchanges whose uplink takes UP_NS and downlink the rest of RTT_NS."""
+
+    UP_NS = 3 * MS
+
+    def sync_clock(self, estimator: OffsetEstimator) -> bool:
+        self.exchanges += 1
+        t1 = self.clock.now_ns()
+        self.clock.advance(RTT_NS)
+        remote = t1 + self.UP_NS + OFFSET_NS
+        return estimator.add(t1, remote, remote, self.clock.now_ns())
+
+
+def test_offset_error_against_the_truth() -> None:
+    """With the vehicle's true clock given, the stats show estimate minus truth (half the
+    asymmetry here) and its largest size once ready; without it, None."""
+    from services.common.clock import SkewedClock
+
+    svc = AsymmetricVehicle()
+    truth = SkewedClock(offset_ns=OFFSET_NS, drift_ppm=0.0, epoch_ns=0)  # mono = FakeClock
+    vc = VehicleClock(svc, 1.0, truth=truth)
+    plain = VehicleClock(FakeVehicle(), 1.0)
+    for _ in range(STARTUP_SYNCS + 2):
+        svc.tick(100.0)
+    st = vc.stats()
+    half_asym_ms = (AsymmetricVehicle.UP_NS - (RTT_NS - AsymmetricVehicle.UP_NS)) / 2 / MS
+    assert st.offset_error_ms == pytest.approx(half_asym_ms, abs=1e-6)
+    assert st.offset_error_max_ms == pytest.approx(half_asym_ms, abs=1e-6)
+    assert plain.stats().offset_error_ms is None and plain.stats().offset_error_max_ms is None
