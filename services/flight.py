@@ -33,7 +33,13 @@ from typing import Any, Literal
 
 import zenoh
 
-from dkb_common.config import ConfigError, load_config, parse_override
+from dkb_common.config import (
+    ConfigError,
+    SessionConfig,
+    config_from_dict,
+    load_config,
+    parse_override,
+)
 from dkb_common.flight_record import RecordWriter
 from dkb_common.sim.link_model import LinkModel, LinkProfile
 from dkb_common.sim.link_report import HoldTimeline
@@ -65,10 +71,14 @@ from dkb_common.wire.topology import (
     key_pattern,
     vehicle_pattern,
 )
+from services.certs import plan_deployment, write_deployment
 from services.common.clock import MONOTONIC, Clock
 from services.common.lifecycle import Worker
-from services.launch import Launcher, free_port, router_config, wait_alive
+from services.launch import Launcher, free_ports, router_config, wait_alive
 from services.netns import NetnsPair
+from services.runtime import LOOPBACK_LISTEN, zenoh_config
+from services.secure import SecureSessions, secure_sessions
+from services.sim.sim_clocks import clock_tables
 
 log = logging.getLogger("dkb.flight")
 
@@ -131,6 +141,15 @@ class FlightConfig:
     # the links between the routers: "tcp", one TCP link (a loss stalls the stream, nothing
     # is lost); "tcp+udp" adds a best-effort UDP link (docs/network.md, "Session settings")
     link_transport: Literal["tcp", "tcp+udp"] = "tcp"
+    # sim only: the vehicle side's host clock against the base's (a separate host), and the
+    # laser's own timer (SCIP time stamps); see services/sim/sim_clocks.py
+    vehicle_clock_offset_s: float = 0.0
+    vehicle_clock_drift_ppm: float = 0.0
+    laser_clock_offset_ms: int = 0
+    laser_clock_skew_ppm: float = 0.0
+    # mutual TLS with access control on both routers and the link (the shipped
+    # *-router-tls.json5), certificates made for the flight in OUT/certs
+    secure: bool = False
     # "netns": each side in its own network namespace, on a veth pair (root only)
     hosts: Literal["local", "netns"] = "local"
 
@@ -161,8 +180,29 @@ class FlightConfig:
             raise ValueError(f"hosts: expected local or netns, got {self.hosts!r}")
         if self.hosts == "netns" and self.link is None:
             raise ValueError("hosts: netns needs a link (the emulator sits between the sides)")
+        if self.secure and self.link is None:
+            raise ValueError("secure: needs a link (each side's router checks the other's "
+                             "certificate)")
+        if self.secure and self.link_transport != "tcp":
+            raise ValueError("secure: TLS runs over TCP only (link_transport tcp)")
+        if self.secure and self.hosts != "local":
+            raise ValueError("secure: flies on this host's loopback only (hosts local)")
         if self.link is not None:
             self.link_profile()  # a missing profile or a bad key stops here
+        self.clock_tables()  # an offset or skew out of range stops here
+
+    def clock_tables(self, epoch_ns: int | None = None) -> dict[str, dict[str, Any]]:
+        """The clock tables merged into each service's config (ValueError naming a bad one)."""
+        return clock_tables(vehicle_clock_offset_s=self.vehicle_clock_offset_s,
+                            vehicle_clock_drift_ppm=self.vehicle_clock_drift_ppm,
+                            laser_clock_offset_ms=self.laser_clock_offset_ms,
+                            laser_clock_skew_ppm=self.laser_clock_skew_ppm, epoch_ns=epoch_ns)
+
+    def link_asymmetry_ms(self) -> float | None:
+        """Uplink minus downlink base delay of the link (None without a link): what bounds
+        the clock offset estimate's error (half of it)."""
+        p = self.link_profile()
+        return None if p is None else p.uplink.delay_ms - p.downlink.delay_ms
 
     def link_path(self) -> Path | None:
         """The link profile's file: a name from deploy/links, or a path."""
@@ -276,6 +316,7 @@ class FlightResult:
     lost: tuple[LostService, ...] = ()
     logs: dict[str, Path] = field(default_factory=dict)  # each service's log file
     holds: tuple[HoldTimeline, ...] = ()  # the joystick's and the executor's
+    clock_polls: tuple[ServiceStatus, ...] = ()  # joystick and boundary, polled in flight
     rtts_ns: tuple[int, ...] = ()  # the flight's clock exchanges base -> vehicle
     rtt_lost: int = 0  # exchanges without an answer within RTT_PROBE_TIMEOUT_S
     # each relay's last counters (link_sim: TCP, link_sim_udp: UDP) and when they were read
@@ -286,11 +327,12 @@ class FlightResult:
         return None if self.link_profile is None else LinkModel(self.link_profile)
 
 
-def _session(router_port: int, listen_port: int) -> dict[str, Any]:
+def _session(router_port: int) -> dict[str, Any]:
+    """A peer of the flight's router, listening on a loopback port the OS picks."""
     return {
         "mode": "peer",
         "connect": [f"tcp/127.0.0.1:{router_port}"],
-        "listen": [f"tcp/127.0.0.1:{listen_port}"],
+        "listen": [LOOPBACK_LISTEN],
         "multicast_scouting": False,
     }
 
@@ -313,6 +355,7 @@ class LinkLayout:
 
     vehicle_addr: str = "127.0.0.1"
     sock_dir: Path = Path("/tmp")
+    secure: SecureSessions | None = None  # mutual TLS: every session of the flight
 
     def sock(self, side: str) -> str:
         return f"unixsock-stream/{self.sock_dir / f'{side}.sock'}"
@@ -320,6 +363,20 @@ class LinkLayout:
 
 def _client(port: int) -> dict[str, Any]:
     return {"mode": "client", "connect": [f"tcp/127.0.0.1:{port}"], "multicast_scouting": False}
+
+
+def make_secure(cfg: FlightConfig, ports: Mapping[str, int], out_dir: Path) -> SecureSessions:
+    """Certificates for the flight (a new CA each time) in out_dir/certs, and the sessions
+    of the shipped TLS router configs with this flight's names and ports (on loopback)."""
+    plan = plan_deployment(out_dir / "certs", fleet=cfg.fleet, vehicle=cfg.vehicle)
+    write_deployment(plan, force=True)
+    rendered = out_dir / "services"
+    rendered.mkdir(parents=True, exist_ok=True)
+    return secure_sessions(
+        plan, rendered, vehicle_local=f"tls/127.0.0.1:{ports['router_vehicle']}",
+        vehicle_wifi=f"tls/127.0.0.1:{ports['router_vehicle_wifi']}",
+        base_local=f"tls/127.0.0.1:{ports['router_base']}",
+        base_dial=f"tls/localhost:{ports['link']}", sim=True)
 
 
 def link_configs(cfg: FlightConfig, ports: Mapping[str, int],
@@ -340,6 +397,16 @@ def link_configs(cfg: FlightConfig, ports: Mapping[str, int],
                 "listen": f"127.0.0.1:{ports[listen]}", "transport": transport,
                 "link": cfg.link_table()}
 
+    if layout.secure is not None:
+        sec = layout.secure
+        return {
+            "router_vehicle": {"identity": {**ident, "name": "router_vehicle"},
+                               "session": sec.vehicle_router},
+            "router_base": {"identity": {**ident, "name": "router_base"},
+                            "session": sec.base_router},
+            "link_sim": {**relay("link_sim", "tcp", "router_vehicle_wifi", "link"),
+                         "session": sec.base_client},
+        }
     out = {
         "router_vehicle": {
             "identity": {**ident, "name": "router_vehicle"},
@@ -375,15 +442,26 @@ def service_configs(cfg: FlightConfig, ports: Mapping[str, int],
 
     def base(name: str) -> dict[str, Any]:
         if linked:  # a client of its own side's router
-            router = "router_vehicle" if SIDE_OF[name] == "vehicle" else "router_base"
+            vehicle_side = SIDE_OF[name] == "vehicle"
+            if layout is not None and layout.secure is not None:
+                sec = layout.secure
+                return {"identity": dict(ident),
+                        "session": sec.vehicle_client if vehicle_side else sec.base_client}
+            router = "router_vehicle" if vehicle_side else "router_base"
             return {"identity": dict(ident), "session": _client(ports[router])}
-        return {"identity": dict(ident), "session": _session(ports["router"],
-                                                             ports[f"zenoh_{name}"])}
+        return {"identity": dict(ident), "session": _session(ports["router"])}
 
     pilot = _pilot_table(cfg)
     links = link_configs(cfg, ports, layout or LinkLayout()) if linked else {}
+    services = _services(cfg, ports, base, world_ref, pilot, linked)
+    clocks = cfg.clock_tables()
+    return {**links, **{name: {**c, **clocks.get(name, {})} for name, c in services.items()}}
+
+
+def _services(cfg: FlightConfig, ports: Mapping[str, int],
+              base: Callable[[str], dict[str, Any]], world_ref: str, pilot: dict[str, Any],
+              linked: bool) -> dict[str, dict[str, Any]]:
     return {
-        **links,
         "vehicle_sim": {
             **base("vehicle_sim"),
             "port": ports["mavlink"],
@@ -444,14 +522,15 @@ def service_configs(cfg: FlightConfig, ports: Mapping[str, int],
     }
 
 
+PORTS = {"router": "tcp", "mavlink": "udp", "scip": "tcp", "haptic": "udp",
+         "router_vehicle": "tcp", "router_vehicle_wifi": "tcp", "router_base": "tcp",
+         "link": "tcp", "router_vehicle_wifi_udp": "udp", "link_udp": "udp"}
+
+
 def allocate_ports() -> dict[str, int]:
-    ports = {"router": free_port(), "mavlink": free_port("udp"), "scip": free_port(),
-             "haptic": free_port("udp")}
-    for name in (*SERVICES, "router_vehicle", "router_vehicle_wifi", "router_base", "link"):
-        ports[f"zenoh_{name}" if name in SERVICES else name] = free_port()
-    ports["router_vehicle_wifi_udp"] = free_port("udp")
-    ports["link_udp"] = free_port("udp")
-    return ports
+    """A distinct free loopback port for each of PORTS (all held until every one is chosen,
+    so no two are the same)."""
+    return free_ports(PORTS)
 
 
 class Flight:
@@ -471,27 +550,16 @@ class Flight:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self._own_sock_dir: Path | None = None
         self.netns: NetnsPair | None = None
-        if self.linked and layout is None:
-            # short and private: a Unix socket path has at most 107 bytes
-            self._own_sock_dir = Path(tempfile.mkdtemp(prefix="dkb-sim-"))
-            layout = LinkLayout(sock_dir=self._own_sock_dir)
-            if cfg.hosts == "netns":  # the Unix sockets reach into both namespaces
-                try:
-                    self.netns = NetnsPair.create()
-                except BaseException:
-                    shutil.rmtree(self._own_sock_dir, ignore_errors=True)
-                    raise
-                layout = LinkLayout(vehicle_addr=self.netns.address("vehicle"),
-                                    sock_dir=self._own_sock_dir)
-                prefixes = {s: self.netns.prefix(s) for s in ("vehicle", "base")}
-        self.layout = layout
-        self.prefixes = dict(prefixes or {})
+        self.ports = allocate_ports()
         try:
-            self.ports = allocate_ports()
+            if self.linked and layout is None:
+                layout, prefixes = self._place(cfg)
             self.configs = service_configs(cfg, self.ports, layout)
         except BaseException:
             self._remove_hosts()
             raise
+        self.layout = layout
+        self.prefixes = dict(prefixes or {})
         self.launcher = Launcher(self.out_dir / "services", clock=clock)
         self.record_path = self.out_dir / "record.msgpack"
         self._record_fh = self.record_path.open("wb")
@@ -513,6 +581,21 @@ class Flight:
         self._probe_stop = threading.Event()
         self._probe: Worker | None = None
         self.exit_codes: dict[str, int | None] = {}
+
+    def _place(self, cfg: FlightConfig) -> tuple[LinkLayout, dict[str, tuple[str, ...]]]:
+        """Where the two sides of a flight over a link run: the Unix sockets the flight joins
+        them on, the certificates with `secure`, the namespaces with hosts "netns"."""
+        # short and private: a Unix socket path has at most 107 bytes
+        self._own_sock_dir = Path(tempfile.mkdtemp(prefix="dkb-sim-"))
+        if cfg.secure:
+            return LinkLayout(sock_dir=self._own_sock_dir,
+                              secure=make_secure(cfg, self.ports, self.out_dir)), {}
+        if cfg.hosts == "netns":  # the Unix sockets reach into both namespaces
+            self.netns = NetnsPair.create()
+            return (LinkLayout(vehicle_addr=self.netns.address("vehicle"),
+                               sock_dir=self._own_sock_dir),
+                    {s: self.netns.prefix(s) for s in ("vehicle", "base")})
+        return LinkLayout(sock_dir=self._own_sock_dir), {}
 
     # -- lifecycle -------------------------------------------------------------------------
 
@@ -605,12 +688,17 @@ class Flight:
         """Open a client session on each side's router (over its Unix socket), subscribe."""
         assert self.layout is not None
         f, v = self.cfg.fleet, self.cfg.vehicle
+        sec = self.layout.secure
         for side in ("vehicle", "base"):
-            conf = zenoh.Config()
-            conf.insert_json5("mode", '"client"')
-            conf.insert_json5("connect/endpoints", f'["{self.layout.sock(side)}"]')
+            if sec is not None:  # the side's own certificate, on its router's TLS listener
+                table = sec.vehicle_client if side == "vehicle" else sec.base_client
+                conf = zenoh_config(config_from_dict(SessionConfig, table, f"{side} client"))
+            else:
+                conf = zenoh.Config()
+                conf.insert_json5("mode", '"client"')
+                conf.insert_json5("connect/endpoints", f'["{self.layout.sock(side)}"]')
+                conf.insert_json5("scouting/multicast/enabled", "false")
             conf.insert_json5("connect/timeout_ms", str(int(self.cfg.startup_timeout_s * 1e3)))
-            conf.insert_json5("scouting/multicast/enabled", "false")
             self._sessions[side] = zenoh.open(conf)
         veh, base = self._sessions["vehicle"], self._sessions["base"]
         self._eyes = base.declare_publisher(key(SIM_EYES, f, v),
@@ -772,6 +860,7 @@ class Flight:
         limit_s = cfg.time_limit_s()
         pilot: HapticSimStats | None = None
         polled: dict[str, ServiceStatus] = {}  # the joystick's last answer, for the report
+        clock_polls: list[ServiceStatus] = []  # the clock estimators' answers over the flight
         noticed: set[str] = set()
         interrupted = False
         self._probe = Worker("rtt-probe", self._probe_rtt, self._probe_stop)
@@ -786,10 +875,12 @@ class Flight:
                             on_loss(x, (x.t_ns - t0) / 1e9)
                 if not self.launcher.procs["haptic_sim"].lost():
                     pilot = self.pilot() or pilot
-                if not self.launcher.procs["joystick"].lost():
-                    st = self.status("joystick", timeout_s=1.0)
-                    if st is not None:
-                        polled["joystick"] = st
+                for name in ("joystick", "boundary"):
+                    if not self.launcher.procs[name].lost():
+                        st = self.status(name, timeout_s=1.0)
+                        if st is not None:
+                            polled[name] = st
+                            clock_polls.append(st)
                 with self._lock:
                     hold = self._hold
                 if flight_over(elapsed_s=(self.clock.now_ns() - t0) / 1e9, limit_s=limit_s,
@@ -827,6 +918,7 @@ class Flight:
             lost=losses_in_flight(self.lost(), t1_ns=t1, interrupted=interrupted),
             logs={name: p.log_path for name, p in self.launcher.procs.items()},
             holds=holds,
+            clock_polls=tuple(clock_polls),
             rtts_ns=rtts,
             rtt_lost=self.rtt_lost,
             link=link,

@@ -42,6 +42,24 @@ def free_port(kind: str = "tcp", host: str = "127.0.0.1") -> int:
         return port
 
 
+def free_ports(kinds: Mapping[str, str], host: str = "127.0.0.1") -> dict[str, int]:
+    """A distinct free port per name (kind "tcp" or "udp"), every socket held until all are
+    chosen: a port released too soon can come back from the next bind."""
+    socks: list[socket.socket] = []
+    ports: dict[str, int] = {}
+    try:
+        for name, kind in kinds.items():
+            s = socket.socket(socket.AF_INET,
+                              socket.SOCK_STREAM if kind == "tcp" else socket.SOCK_DGRAM)
+            socks.append(s)
+            s.bind((host, 0))
+            ports[name] = s.getsockname()[1]
+    finally:
+        for s in socks:
+            s.close()
+    return ports
+
+
 def _die_with_parent() -> None:  # runs in the child between fork and exec
     try:
         libc = ctypes.CDLL(None, use_errno=True)

@@ -24,8 +24,8 @@ from dkb_common.sim.link_report import (
     union_s,
 )
 from dkb_common.wire.messages import ServiceStatus, VelocitySetpoint
-from dkb_common.wire.status import JoystickStats
-from services.argtypes import out_dir_problem, seconds_up_to
+from dkb_common.wire.status import ExecutorStats, JoystickStats
+from services.argtypes import finite_float, out_dir_problem, seconds_up_to
 from services.flight import (
     HOLD_SEEN_S,
     LINK_PROFILES_DIR,
@@ -37,6 +37,7 @@ from services.flight import (
     LostService,
 )
 from services.netns import netns_unavailable_reason, sigterm_as_exit
+from services.sim.sim_clocks import clock_report
 from services.status_cli import plain
 
 
@@ -70,10 +71,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the links between the two routers: tcp (default), one TCP link "
                              "(a loss stalls everything behind it); tcp+udp adds a best-effort "
                              "UDP link (see docs/network.md for what each gives)")
+    parser.add_argument("--secure", action="store_true",
+                        help="mutual TLS with access control on both routers and the link "
+                             "(the shipped *-router-tls.json5; certificates made in OUT/certs); "
+                             "implies --link ideal unless --link is given")
     parser.add_argument("--hosts", choices=("local", "netns"), default="local",
                         help="netns: each side in its own Linux network namespace on a veth "
                              "pair, the link emulator on the path (needs root; implies --link "
                              "ideal unless --link is given); default local (loopback)")
+    clocks = parser.add_argument_group("clocks (sim only: the vehicle as a separate host)")
+    clocks.add_argument("--vehicle-clock-offset-s", type=finite_float, default=0.0, metavar="S",
+                        help="the vehicle side's monotonic clock runs S seconds ahead of the "
+                             "base station's (negative: behind); default 0")
+    clocks.add_argument("--vehicle-clock-drift-ppm", type=finite_float, default=0.0,
+                        metavar="P", help="and gains P ppm on it (|P| <= 10000); default 0")
+    clocks.add_argument("--laser-clock-offset-ms", type=int, default=0, metavar="MS",
+                        help="the laser's own timer (SCIP stamps) at start-up; default 0")
+    clocks.add_argument("--laser-clock-skew-ppm", type=finite_float, default=0.0, metavar="P",
+                        help="the laser timer's rate error (|P| <= 10000); default 0")
     parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
     parser.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING"])
 
@@ -137,7 +152,38 @@ def link_report(result: FlightResult,
         "bytes_per_transport": {st.transport: {"uplink": st.uplink.bytes_out,
                                                "downlink": st.downlink.bytes_out}
                                 for st in relays},
+        # the one-way delay the relayed units had (TCP: a unit waits for the one before it)
+        "one_way_ms": {st.transport: {
+            d: {"min": _r2(getattr(st, d).delay_min_ms), "p50": _r2(getattr(st, d).delay_p50_ms)}
+            for d in ("uplink", "downlink")} for st in relays},
     }
+
+
+def _r2(x: float | None) -> float | None:
+    return None if x is None else round(x, 2)
+
+
+def measured_asymmetry_ms(result: FlightResult) -> float | None:
+    """Uplink minus downlink least one-way delay the TCP relay measured (what the clock
+    exchanges, carried on it, could not see); the profile's figure without those counters."""
+    got = result.link.get("link_sim")
+    if got is not None:
+        up, down = got[1].uplink.delay_min_ms, got[1].downlink.delay_min_ms
+        if up is not None and down is not None:
+            return up - down
+    return result.config.link_asymmetry_ms()
+
+
+def _setpoints_at_vehicle(statuses: dict[str, ServiceStatus]) -> dict[str, int] | None:
+    """What the executor did with the set points that reached it (None: it did not answer)."""
+    st = statuses.get("velocity_executor")
+    ex = st.stats if st is not None else None
+    if not isinstance(ex, ExecutorStats):
+        return None
+    return {"accepted": ex.setpoints_accepted, "dropped_stale": ex.dropped_stale,
+            "dropped_future": ex.dropped_future, "dropped_out_of_order": ex.dropped_out_of_order,
+            "dropped_invalid": ex.dropped_invalid, "dropped_non_finite": ex.dropped_non_finite,
+            "dropped_over_limit": ex.dropped_over_limit, "reordered": ex.setpoints_reordered}
 
 
 def report(result: FlightResult) -> dict[str, Any]:
@@ -156,6 +202,7 @@ def report(result: FlightResult) -> dict[str, Any]:
         "world": cfg.world_name(),
         "flavour": cfg.flavour,
         "hosts": cfg.hosts,
+        "secure": cfg.secure,
         **summarize(s, d_sf_m=cfg.d_sf_m, vehicle_radius_m=cfg.vehicle_radius_m),
         "duration_s": round(end_s, 2),
         "completed": result.completed,
@@ -171,6 +218,15 @@ def report(result: FlightResult) -> dict[str, Any]:
         # executor had no fresh set point (its watchdog); seconds since the flight start
         "holds": holds_report(result.holds, t0_ns=result.t0_ns, t1_ns=result.t1_ns),
         "link": link_report(result, messages),
+        "setpoints_at_vehicle": _setpoints_at_vehicle(result.statuses),
+        # the base side's estimate of the vehicle clock against the truth the sim knows
+        "clock": clock_report(
+            [*result.clock_polls, *result.statuses.values()],
+            vehicle_clock_offset_s=cfg.vehicle_clock_offset_s,
+            vehicle_clock_drift_ppm=cfg.vehicle_clock_drift_ppm,
+            laser_clock_offset_ms=cfg.laser_clock_offset_ms,
+            laser_clock_skew_ppm=cfg.laser_clock_skew_ppm,
+            asymmetry_ms=measured_asymmetry_ms(result)),
         "pilot": None if result.pilot is None else plain(result.pilot),
         "messages_recorded": result.entries,
         "messages_invalid": bad,
@@ -196,6 +252,17 @@ def _print_report(rep: dict[str, Any], result: FlightResult, png: Path, out_dir:
     link = rep["link"]
     if link is not None:
         print(f"  link               {_link_text(link)}")
+    sp = rep["setpoints_at_vehicle"]
+    if sp is not None:
+        print(f"  at the vehicle     {sp['accepted']} set points accepted, dropped: "
+              f"{sp['dropped_stale']} stale, {sp['dropped_future']} from the future, "
+              f"{sp['dropped_out_of_order']} out of order")
+    c = rep["clock"]
+    limit = c.get("offset_error_limit_ms")
+    print(f"  vehicle clock      {c['offset_s']:g} s, {c['drift_ppm']:g} ppm: estimate off by "
+          f"at most {c['offset_error_ms']} ms after start-up"
+          + ("" if limit is None else f" (limit {limit:g} ms)")
+          + f", drift estimated {c['drift_estimate_ppm']} ppm")
     for x in rep["services_lost"]:
         print(f"  service lost       {x['service']} at {x['t_s']} s (exit code {x['exit_code']})")
     if rep["services_lost"]:
@@ -254,12 +321,16 @@ def run(args: argparse.Namespace) -> int:
         if reason is not None:
             print(f"dkb sim: --hosts netns: {reason}", file=sys.stderr)
             return 2
-    link = args.link or ("ideal" if args.hosts == "netns" else None)
+    link = args.link or ("ideal" if args.hosts == "netns" or args.secure else None)
     try:
         cfg = FlightConfig(scenario=args.scenario, mode=args.mode, duration_s=args.duration,
                            out_dir=out_dir, flavour=args.flavour, head_on_only=args.head_on,
                            link=link, link_set=tuple(args.link_set), hosts=args.hosts,
-                           link_transport=args.link_transport)
+                           link_transport=args.link_transport, secure=args.secure,
+                           vehicle_clock_offset_s=args.vehicle_clock_offset_s,
+                           vehicle_clock_drift_ppm=args.vehicle_clock_drift_ppm,
+                           laser_clock_offset_ms=args.laser_clock_offset_ms,
+                           laser_clock_skew_ppm=args.laser_clock_skew_ppm)
     except ValueError as exc:
         print(f"dkb sim: {exc}", file=sys.stderr)
         return 2
@@ -271,6 +342,8 @@ def run(args: argparse.Namespace) -> int:
         over = "" if cfg.link is None else f" over link {cfg.link} (2 routers and link_sim)"
         if cfg.hosts == "netns":
             over += ", each side in its own network namespace"
+        if cfg.secure:
+            over += ", mutual TLS"
         print(f"dkb sim: scenario {cfg.scenario}, {cfg.mode} mode, starting 7 services{over} ...",
               flush=True)
 

@@ -167,3 +167,21 @@ def test_sigterm_of_dkb_sim_removes_its_namespaces(tmp_path: Path) -> None:
     after = set(subprocess.run(["ip", "netns", "list"], capture_output=True, text=True,
                                check=True).stdout.split())
     assert {n for n in after - before if n.startswith("dkb-")} == set(), after
+
+
+def test_secure_flight_the_paired_base_flies(tmp_path: Path) -> None:
+    """--secure: both routers on mutual TLS with the shipped access control, the link through
+    the emulator; the paired base station's set points reach the vehicle and it flies."""
+    cfg = FlightConfig(scenario="B", out_dir=tmp_path, duration_s=8.0, link="ideal", secure=True)
+    with Flight(cfg) as flight:
+        result = flight.fly()
+        sessions = [c["session"] for c in flight.configs.values()]
+    assert not result.lost, result.lost
+    rep = report(result)
+    assert rep["secure"] is True and rep["collisions"] == 0
+    assert rep["setpoints_at_vehicle"]["accepted"] > 100, rep["setpoints_at_vehicle"]
+    assert rep["link"]["rtt"]["n"] > 5  # the clock queries cross too
+    # every session of the flight is on TLS: no plain TCP endpoint anywhere
+    endpoints = [ep for s in sessions for ep in (*s.get("listen", ()), *s.get("connect", ()))]
+    assert endpoints and all(ep.startswith("tls/") for ep in endpoints), endpoints
+    assert (tmp_path / "certs" / "ca.pem").is_file()

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from services.argtypes import out_dir_problem, seconds_up_to
+from services.argtypes import finite_float, out_dir_problem, seconds_up_to
 from services.cli import main
 
 
@@ -20,6 +20,18 @@ def test_seconds_up_to() -> None:
         parse("5000")
     with pytest.raises(argparse.ArgumentTypeError, match="> 0"):
         parse("0")
+
+
+@pytest.mark.parametrize("text", ["nan", "inf", "-inf", "abc", ""])
+def test_finite_float_refuses(text: str) -> None:
+    """A non-finite or non-numeric value is a usage error naming it."""
+    with pytest.raises(argparse.ArgumentTypeError, match=repr(text).replace("'", "'")):
+        finite_float(text)
+
+
+def test_finite_float_passes_negatives() -> None:
+    """Any finite number passes, negative ones too (a clock behind)."""
+    assert finite_float("-1000") == -1000.0
 
 
 def test_out_dir_problem(tmp_path: Path) -> None:
