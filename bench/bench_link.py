@@ -47,12 +47,28 @@ def fly(profile: str, duration_s: float, transport: str, out: Path) -> dict[str,
     return rep
 
 
-def _first(holds: list[dict[str, Any]], source: str, a: float, b: float) -> dict[str, Any] | None:
-    """The first hold of `source` that begins in [a, b]."""
-    for h in holds:
-        if h["reason"].startswith(source + ":") and a <= h["start_s"] <= b:
-            return h
-    return None
+def held_spans(holds: list[dict[str, Any]], source: str) -> list[tuple[float, float]]:
+    """The times `source` held, overlapping holds merged."""
+    spans: list[tuple[float, float]] = []
+    for a, b in sorted((h["start_s"], h["end_s"]) for h in holds
+                       if h["reason"].startswith(source + ":")):
+        if spans and a <= spans[-1][1]:
+            spans[-1] = (spans[-1][0], max(spans[-1][1], b))
+        else:
+            spans.append((a, b))
+    return spans
+
+
+def notice_recover_ms(spans: list[tuple[float, float]], s: float,
+                      e: float) -> tuple[int | None, int | None]:
+    """For an outage [s, e]: from s until the source holds (0 if it already held), and from e
+    until that hold ends; None if it did not hold during the outage."""
+    inside = [(a, b) for a, b in spans if a < e and b > s]
+    if not inside:
+        return None, None
+    a, _ = inside[0]
+    _, b = inside[-1]
+    return round(max(0.0, a - s) * 1e3), round((b - e) * 1e3)
 
 
 def outage_figures(rep: dict[str, Any]) -> list[dict[str, Any]]:
@@ -61,9 +77,8 @@ def outage_figures(rep: dict[str, Any]) -> list[dict[str, Any]]:
     for s, e in rep["link"]["outages"] or []:
         row: dict[str, Any] = {"start_s": s, "length_s": round(e - s, 2)}
         for side, source in (("vehicle", "velocity_executor"), ("base", "joystick")):
-            h = _first(rep["holds"], source, s - 0.05, e)
-            row[f"notice_{side}_ms"] = None if h is None else round((h["start_s"] - s) * 1e3)
-            row[f"recover_{side}_ms"] = None if h is None else round((h["end_s"] - e) * 1e3)
+            notice, recover = notice_recover_ms(held_spans(rep["holds"], source), s, e)
+            row[f"notice_{side}_ms"], row[f"recover_{side}_ms"] = notice, recover
         out.append(row)
     return out
 
@@ -97,7 +112,10 @@ def write_docs(rows: list[dict[str, Any]], machine: str, duration_s: float) -> N
     lines = [
         f"Measured by `python bench/bench_link.py --write-docs` on {machine}: scenario B for "
         f"{duration_s:g} s per profile, both sides on loopback, outages of {SHORT[1]:g} s and "
-        f"{LONG[1]:g} s added at {SHORT[0]:g} s and {LONG[0]:g} s of the link's time.",
+        f"{LONG[1]:g} s added at {SHORT[0]:g} s and {LONG[0]:g} s of the link's time "
+        "(for `wifi-edge` in place of its own). RTT: the flight's clock exchanges, base to "
+        "vehicle; lost: no answer within 1 s. The percentiles include the outages: the set "
+        "points held up in an outage arrive at its end, that old.",
         "",
         "| profile | link | RTT p50 / p99 (lost) | set-point age p50 / p99 | set points | holds "
         "(s held) | min clearance | collisions |",

@@ -129,7 +129,9 @@ def link_report(result: FlightResult,
     if "link_sim" not in result.link or model is None:
         return {**out, "loss_pct": None, "outages": None, "outage_s": None, "bytes": None}
     read_ns, tcp = result.link["link_sim"]
-    epoch_ns = read_ns - int(tcp.elapsed_s * 1e9)  # the link's time 0 on the flight's clock
+    # the link's time 0 on the flight's clock: link_sim runs on the flight's host, on its
+    # monotonic clock (without the stamp: from the elapsed time it answered, a little late)
+    epoch_ns = tcp.started_ns or read_ns - int(tcp.elapsed_s * 1e9)
     spans = outages_in_flight(model.outages.spans, epoch_ns=epoch_ns, t0_ns=result.t0_ns,
                               t1_ns=result.t1_ns)
     relays = [st for _, st in result.link.values()]

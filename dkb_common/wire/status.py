@@ -344,6 +344,8 @@ class LinkSimStats(ServiceStats):
     connect_failures: int = field(metadata=spec(_COUNT))  # TCP: the target refused
     uplink: LinkDirectionStats = field(metadata=spec(_LINK_DIRECTION))  # base -> vehicle
     downlink: LinkDirectionStats = field(metadata=spec(_LINK_DIRECTION))  # vehicle -> base
+    # the relay's time 0 (outages are scheduled from it) on link_sim's host clock; 0: unknown
+    started_ns: int = field(default=0, metadata=spec(_COUNT))
 
 
 STATS_TYPES: tuple[type[ServiceStats], ...] = (

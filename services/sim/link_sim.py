@@ -190,6 +190,11 @@ class _RelayBase(LinkBase):
         """Seconds since the relay opened (the time of the profile's outages)."""
         return (self._clock.now_ns() - self._t0_ns) / 1e9
 
+    @property
+    def started_ns(self) -> int:
+        """When the relay opened (its time 0), on its clock."""
+        return self._t0_ns
+
     def wait_until_s(self, t_s: float) -> None:
         """Wait on the relay's clock until its time reaches t_s (or the relay closes)."""
         self._clock.wait_until_ns(self._t0_ns + round(t_s * 1e9), self.stopping)
@@ -564,7 +569,7 @@ def run_link_sim(cfg: LinkSimConfig) -> int:
                 profile=profile.name, transport=cfg.transport, listen=bound, target=cfg.target,
                 elapsed_s=max(0.0, s.elapsed_s), outage_s=s.outage_s,
                 connections=s.connections, connect_failures=s.connect_failures,
-                uplink=s.uplink, downlink=s.downlink,
+                uplink=s.uplink, downlink=s.downlink, started_ns=relay.started_ns,
             )
 
         svc.set_stats(stats)
