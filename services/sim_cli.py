@@ -264,7 +264,9 @@ def _print_report(rep: dict[str, Any], result: FlightResult, png: Path, out_dir:
     print(f"  vehicle clock      {c['offset_s']:g} s, {c['drift_ppm']:g} ppm: estimate off by "
           f"at most {c['offset_error_ms']} ms after start-up"
           + ("" if limit is None else f" (limit {limit:g} ms)")
-          + f", drift estimated {c['drift_estimate_ppm']} ppm")
+          + (", drift not estimated yet (it needs 10 s of exchanges)"
+             if c["drift_estimate_ppm"] is None else
+             f", drift estimated {c['drift_estimate_ppm']:.1f} ppm"))
     for x in rep["services_lost"]:
         print(f"  service lost       {x['service']} at {x['t_s']} s (exit code {x['exit_code']})")
     if rep["services_lost"]:
