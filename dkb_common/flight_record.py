@@ -242,6 +242,26 @@ def _active_time(t: FloatArray, active: npt.NDArray[np.bool_]) -> float:
     return float(np.sum(dt[active[:-1]]))
 
 
+STEP_WINDOW_S = 0.02  # the window of the set-point rise and jump figures
+
+
+def max_changes(t: FloatArray, v: FloatArray, window_s: float = STEP_WINDOW_S,
+                ) -> tuple[float, float]:
+    """The largest rise of |v| and the largest change of the vector v between two samples at
+    most `window_s` apart (t sorted); 0 for fewer than two samples."""
+    speed = np.linalg.norm(v, axis=1) if len(v) else np.zeros(0)
+    rise = jump = 0.0
+    for lag in range(1, len(t)):
+        close = (t[lag:] - t[:-lag]) <= window_s + 1e-9
+        if not close.any():
+            break  # t is sorted: a longer lag is only farther apart
+        d_speed = (speed[lag:] - speed[:-lag])[close]
+        d_vec = np.linalg.norm(v[lag:] - v[:-lag], axis=1)[close]
+        rise = max(rise, float(d_speed.max()))
+        jump = max(jump, float(d_vec.max()))
+    return rise, jump
+
+
 def summarize(s: Series, *, d_sf_m: float, vehicle_radius_m: float) -> dict[str, Any]:
     """The figures of a flight: collisions, clearances, time with the boundary active."""
     collisions = 0
@@ -268,4 +288,9 @@ def summarize(s: Series, *, d_sf_m: float, vehicle_radius_m: float) -> dict[str,
         "setpoint_rate_hz": round((s.cmd_t.size - 1) / span, 1) if span > 0 else 0.0,
         "max_setpoint_m_s": round(float(speeds.max()), 4) if speeds.size else 0.0,
         "distance_flown_m": round(dist, 3),
+        # the command to the autopilot (ground truth): its largest speed rise and largest
+        # change of the vector within 20 ms
+        **dict(zip(("setpoint_max_rise_m_s_per_20ms", "setpoint_max_jump_m_s_per_20ms"),
+                   (round(x, 4) for x in max_changes(s.truth_t, s.cmd_velocity_world_m_s)),
+                   strict=True)),
     }

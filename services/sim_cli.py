@@ -248,6 +248,9 @@ def _print_report(rep: dict[str, Any], result: FlightResult, png: Path, out_dir:
           f"vehicle radius {cfg.vehicle_radius_m} m)")
     print(f"  boundary active    {rep['boundary_active_s']} s")
     print(f"  set points         {rep['setpoints']} at {rep['setpoint_rate_hz']} Hz")
+    print(f"  set point steps    speed rise up to {rep['setpoint_max_rise_m_s_per_20ms']} m/s, "
+          f"change up to {rep['setpoint_max_jump_m_s_per_20ms']} m/s within 20 ms (autopilot "
+          f"command)")
     print(f"  fail-safe holds    {_holds_text(rep, joystick_log)}")
     held = union_s((h["start_s"], h["end_s"]) for h in rep["holds"])
     print(f"  held               {len(rep['holds'])} times, {held:.1f} s in all (report: holds)")

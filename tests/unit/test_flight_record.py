@@ -14,6 +14,7 @@ from dkb_common.flight_record import (
     clock_offsets,
     decode_entries,
     hold_after_s,
+    max_changes,
     read_record,
     series,
     summarize,
@@ -109,3 +110,27 @@ def test_hold_after_a_loss_on_one_time_base() -> None:
     assert hold_after_s(s, 3.0, end_s=6.0) is None  # still moving at the end
     assert hold_after_s(s, 20.0) is None  # no truth after the loss
     assert hold_after_s(s, 8.0) == pytest.approx(0.0, abs=0.011)  # already holding
+
+
+@pytest.mark.parametrize(
+    ("t", "v", "rise", "jump"),
+    [
+        ([], [], 0.0, 0.0),
+        ([0.0], [[1.0, 0.0, 0.0]], 0.0, 0.0),
+        # 0 -> 0.38 m/s in one 10 ms step: rise and jump 0.38
+        ([0.0, 0.01, 0.02], [[0, 0, 0], [0.38, 0, 0], [0.38, 0, 0]], 0.38, 0.38),
+        # the same change spread over 40 ms: at most half of it in 20 ms
+        ([0.0, 0.02, 0.04], [[0, 0, 0], [0.2, 0, 0], [0.4, 0, 0]], 0.2, 0.2),
+        # a turn at constant speed: no rise, a jump of sqrt(2) * 0.3
+        ([0.0, 0.01], [[0.3, 0, 0], [0, 0.3, 0]], 0.0, 0.4243),
+        # a drop is no rise (safety may cut at once) but is a jump
+        ([0.0, 0.01], [[0.4, 0, 0], [0, 0, 0]], 0.0, 0.4),
+        # samples farther apart than 20 ms do not count
+        ([0.0, 0.05], [[0, 0, 0], [0.5, 0, 0]], 0.0, 0.0),
+    ],
+)
+def test_max_changes_within_20_ms(t: list[float], v: list[list[float]], rise: float,
+                                  jump: float) -> None:
+    """Largest speed rise and vector change between samples at most 20 ms apart."""
+    got = max_changes(np.array(t, dtype=np.float64), np.array(v, dtype=np.float64).reshape(-1, 3))
+    assert got == pytest.approx((rise, jump), abs=1e-4)
