@@ -57,10 +57,10 @@ def _configs(plan: Deployment) -> dict[str, tuple[Path, Path]]:
     from services.secure import BASE_ROUTER, CENTRAL_ROUTER, VEHICLE_ROUTER
 
     out = plan.ca_cert.parent
-    roles = {"vehicle": (VEHICLE_ROUTER, out / "vehicle-router.json"),
-             "base station": (BASE_ROUTER, out / "base-router.json")}
+    roles = {"vehicle": (VEHICLE_ROUTER, out / "vehicle-router.json5"),
+             "base station": (BASE_ROUTER, out / "base-router.json5")}
     if any(h.role == "router" for h in plan.hosts):
-        roles["router"] = (CENTRAL_ROUTER, out / "router.json")
+        roles["router"] = (CENTRAL_ROUTER, out / "router.json5")
     return roles
 
 

@@ -186,7 +186,7 @@ class FlightConfig:
         if self.secure and self.link_transport != "tcp":
             raise ValueError("secure: TLS runs over TCP only (link_transport tcp)")
         if self.secure and self.hosts != "local":
-            raise ValueError("secure: flies on this host's loopback only (hosts local)")
+            raise ValueError("secure: not with hosts netns (it flies on this host's loopback)")
         if self.link is not None:
             self.link_profile()  # a missing profile or a bad key stops here
         self.clock_tables()  # an offset or skew out of range stops here
@@ -238,7 +238,7 @@ class FlightConfig:
         try:
             return load_config(LinkProfile, str(path), self.link_set)
         except ConfigError as e:
-            raise ValueError(f"link: {e}") from None
+            raise ValueError(f"link: {str(e).replace('--set ', '--link-set ')}") from None
 
     def world_name(self) -> str:
         return self.world or self.scenario
@@ -820,7 +820,9 @@ class Flight:
                 break  # the flight ended while it waited: not the link's loss
             with self._lock:
                 if rtt is None:
-                    self.rtt_lost += 1
+                    # before the first answer the base router may not know the vehicle's
+                    # queryable yet (start-up, not the link): not counted
+                    self.rtt_lost += bool(self.rtts_ns)
                 else:
                     self.rtts_ns.append(rtt)
             next_ns = max(next_ns + period_ns, self.clock.now_ns())

@@ -76,9 +76,28 @@ def access_control(template: Path, *, fleet: str, vehicle: str, base: str,
 
 def render_router_config(template: Path, out: Path, *, fleet: str, vehicle: str,
                          base: str = SHIPPED_BASE, sim: bool = False) -> Path:
-    """Write the shipped router config `template` for these names to `out` (JSON); `out`."""
-    conf = zenoh.Config.from_file(str(template))
+    """Write the shipped router config `template` for these names to `out`; `out`.
+
+    Without `sim`: the shipped JSON5 text, comments and all, with its keys and certificate
+    names replaced (for a person to read and edit), checked to give the same access control
+    as the parsed file with the names replaced. With `sim`: JSON, the simulators' keys added.
+    """
     acl = access_control(template, fleet=fleet, vehicle=vehicle, base=base, sim=sim)
+    if not sim:
+        text = template.read_text()
+        for old, new in ((f'"{_keys_of(SHIPPED_FLEET, SHIPPED_VEHICLE)}',
+                          f'"{_keys_of(fleet, vehicle)}'),
+                         (f'"{common_name(SHIPPED_VEHICLE, SHIPPED_FLEET)}"',
+                          f'"{common_name(vehicle, fleet)}"'),
+                         (f'"{common_name(SHIPPED_BASE, SHIPPED_FLEET)}"',
+                          f'"{common_name(base, fleet)}"')):
+            text = text.replace(old, new)
+        got = json.loads(zenoh.Config.from_json5(text).get_json("access_control"))
+        if got != acl:
+            raise SecureConfigError(f"{template}: names not replaced the same way in its text")
+        out.write_text(text)
+        return out
+    conf = zenoh.Config.from_file(str(template))
     conf.insert_json5("access_control", json.dumps(acl))
     out.write_text(str(conf) + "\n")
     return out

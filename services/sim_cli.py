@@ -176,6 +176,20 @@ def measured_asymmetry_ms(result: FlightResult) -> float | None:
     return result.config.link_asymmetry_ms()
 
 
+# FlightConfig fields -> the flags that set them, for error messages
+FLAGS = {"link_set": "--link-set", "link": "--link", "secure": "--secure", "hosts": "--hosts",
+         "head_on_only": "--head-on", "duration_s": "--duration", "link_transport":
+         "--link-transport", "vehicle_clock_offset_s": "--vehicle-clock-offset-s",
+         "vehicle_clock_drift_ppm": "--vehicle-clock-drift-ppm", "laser_clock_offset_ms":
+         "--laser-clock-offset-ms", "laser_clock_skew_ppm": "--laser-clock-skew-ppm"}
+
+
+def flag_text(message: str) -> str:
+    """A FlightConfig error as the user typed it: its field named by its flag."""
+    name, sep, rest = message.partition(":")
+    return f"{FLAGS[name]}:{rest}" if sep and name in FLAGS else message
+
+
 def _setpoints_at_vehicle(statuses: dict[str, ServiceStatus]) -> dict[str, int] | None:
     """What the executor did with the set points that reached it (None: it did not answer)."""
     st = statuses.get("velocity_executor")
@@ -264,9 +278,11 @@ def _print_report(rep: dict[str, Any], result: FlightResult, png: Path, out_dir:
               f"{sp['dropped_out_of_order']} out of order")
     c = rep["clock"]
     limit = c.get("offset_error_limit_ms")
+    over = "" if limit is None else (" within" if c.get("offset_error_ok") else " OVER")
     print(f"  vehicle clock      {c['offset_s']:g} s, {c['drift_ppm']:g} ppm: estimate off by "
           f"at most {c['offset_error_ms']} ms after start-up"
-          + ("" if limit is None else f" (limit {limit:g} ms)")
+          + ("" if limit is None else f" ({over.strip()} the limit {limit:.2f} ms: 1 ms + half "
+                                      f"the measured delay asymmetry)")
           + (", drift not estimated yet (it needs 10 s of exchanges)"
              if c["drift_estimate_ppm"] is None else
              f", drift estimated {c['drift_estimate_ppm']:.1f} ppm"))
@@ -339,7 +355,7 @@ def run(args: argparse.Namespace) -> int:
                            laser_clock_offset_ms=args.laser_clock_offset_ms,
                            laser_clock_skew_ppm=args.laser_clock_skew_ppm)
     except ValueError as exc:
-        print(f"dkb sim: {exc}", file=sys.stderr)
+        print(f"dkb sim: {flag_text(str(exc))}", file=sys.stderr)
         return 2
     problem = out_dir_problem(out_dir)
     if problem is not None:

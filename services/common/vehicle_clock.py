@@ -13,8 +13,9 @@ from dkb_common.wire.status import ClockStats
 from services.common.clock import Clock, true_offset_ns
 
 SYNC_POLL_HZ = 10.0  # the clock loop's rate; exchanges happen every period_s
-STARTUP_SYNCS = 20  # exchanges made back to back at start (one per clock loop tick): the
-# estimate a flight starts on has seen 20 round trips (2 s on a quiet link)
+STARTUP_SYNCS = 10  # exchanges made back to back at start (one per clock loop tick): the
+# estimate a flight starts on has seen 10 round trips (1 s on a quiet link)
+SYNC_TIMEOUT_S = 1.5  # an exchange without a reply this long is lost (WiFi RTTs reach 1 s)
 RTT_WINDOW = 9  # round trips the median is taken over
 WINDOW = 256  # exchanges the estimator keeps (about 50 s at the default 0.2 s period)
 MAX_AGE_NS = 120_000_000_000
@@ -28,7 +29,7 @@ class SyncingService(Protocol):
 
     def every(self, hz: float, fn: Callable[[int], None], name: str | None = None) -> object: ...
 
-    def sync_clock(self, estimator: OffsetEstimator) -> bool:
+    def sync_clock(self, estimator: OffsetEstimator, *, timeout_s: float) -> bool:
         """One exchange with the vehicle's `clock` queryable; True if a sample was added."""
         ...
 
@@ -96,7 +97,7 @@ class VehicleClock:
         self._last_ns = now_ns
         clock = self.svc.clock
         t0 = clock.now_ns()
-        if self.svc.sync_clock(self.estimator):
+        if self.svc.sync_clock(self.estimator, timeout_s=SYNC_TIMEOUT_S):
             self.syncs += 1
             self._rtts_ns.append(clock.now_ns() - t0)
         now = clock.now_ns()

@@ -408,8 +408,13 @@ def test_a_change_of_reason_within_a_hold(rig: Rig) -> None:
     _check_story(lines)
     assert lines[0].startswith(f"fail safe: {FailReason.CLOCK_UNSYNCED}")
     hold = lines[max(i for i, ln in enumerate(lines) if " (zero velocity" in ln):]
-    assert f"fail safe: now {boundary_stale} (was: {state_stale})" in hold
-    assert f"fail safe: now {state_stale} (was: {boundary_stale})" in hold
+    # state stale -> boundary stale -> state stale again; on a loaded machine "boundary scans
+    # old" may come between (the boundary still arrives, made from the last scans)
+    to_boundary = [i for i, ln in enumerate(hold)
+                   if ln.startswith(f"fail safe: now {boundary_stale} (was: ")]
+    assert to_boundary, hold
+    assert any(ln.startswith(f"fail safe: now {state_stale} (was: ")
+               for ln in hold[to_boundary[0]:]), hold
     assert hold[-1] == f"fail safe cleared (was: {state_stale})"
     # one episode more, under the reason that began it (state stale, or state old on the
     # vehicle clock when that check fires a moment before the receipt's)

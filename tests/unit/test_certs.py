@@ -132,7 +132,7 @@ def test_command_prints_what_goes_where(tmp_path: Path, capsys: pytest.CaptureFi
     assert f"{out}/v1-key.pem -> /etc/dkb/tls/host-key.pem" in text
     assert f"{out}/base.pem -> /etc/dkb/tls/host.pem" in text
     assert f"{out}/ca.pem -> /etc/dkb/tls/ca.pem" in text
-    assert f"{out}/vehicle-router.json -> /etc/dkb/zenoh-router.json5 on the vehicle" in text
+    assert f"{out}/vehicle-router.json5 -> /etc/dkb/zenoh-router.json5 on the vehicle" in text
     assert "ca-key.pem stays here" in text
     assert sans(cert(out / "v1.pem")) >= {"192.168.1.20"}
 

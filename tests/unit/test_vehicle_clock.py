@@ -30,7 +30,7 @@ class FakeVehicle:
         self.loops[name] = fn
         return fn
 
-    def sync_clock(self, estimator: OffsetEstimator) -> bool:
+    def sync_clock(self, estimator: OffsetEstimator, *, timeout_s: float = 0.5) -> bool:
         self.exchanges += 1
         t1 = self.clock.now_ns()
         self.clock.advance(RTT_NS)
@@ -100,7 +100,7 @@ class AsymmetricVehicle(FakeVehicle):
 
     UP_NS = 3 * MS
 
-    def sync_clock(self, estimator: OffsetEstimator) -> bool:
+    def sync_clock(self, estimator: OffsetEstimator, *, timeout_s: float = 0.5) -> bool:
         self.exchanges += 1
         t1 = self.clock.now_ns()
         self.clock.advance(RTT_NS)
