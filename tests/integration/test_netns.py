@@ -280,8 +280,14 @@ def test_ctrl_c_while_creating_waits_then_removes(monkeypatch: pytest.MonkeyPatc
         finished.append(self.names.tag)
 
     monkeypatch.setattr(NetnsPair, "_build", build_interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        NetnsPair.create()
+    # Ctrl-C as an interactive Python has it (a shell's background job starts with SIGINT
+    # ignored, and then nothing is to be raised)
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            NetnsPair.create()
+    finally:
+        signal.signal(signal.SIGINT, old)
     assert finished, "the signal cut creation short"
     assert pair_gone(PairNames(tag=finished[0]))
     assert dkb_state() == before
