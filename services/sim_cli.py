@@ -267,7 +267,9 @@ def _print_report(rep: dict[str, Any], result: FlightResult, png: Path, out_dir:
           f"command)")
     print(f"  fail-safe holds    {_holds_text(rep, joystick_log)}")
     held = union_s((h["start_s"], h["end_s"]) for h in rep["holds"])
-    print(f"  held               {len(rep['holds'])} times, {held:.1f} s in all (report: holds)")
+    n = len(rep["holds"])
+    print(f"  held               {n} time{'' if n == 1 else 's'}, {held:.1f} s in all "
+          f"(report: holds)")
     link = rep["link"]
     if link is not None:
         print(f"  link               {_link_text(link)}")
