@@ -186,6 +186,21 @@ class StepOutput:
     fail: FailReason | None  # None: flying
 
 
+def setpoint_due(now_ns: int, *, next_periodic_ns: int, last_sent_ns: int | None,
+                 last_sent_v: npt.ArrayLike | None, v_ref: npt.ArrayLike, threshold_m_s: float,
+                 min_interval_ns: int) -> tuple[bool, bool]:
+    """Whether a set point leaves now: (due, on_change). Due on the steady stream's grid, or
+    as soon as v_ref has moved more than `threshold_m_s` from the last one sent, at most one
+    per `min_interval_ns` (a push reaches the vehicle within a tick, not a stream period)."""
+    if now_ns >= next_periodic_ns:
+        return True, False
+    if last_sent_ns is None or last_sent_v is None or now_ns - last_sent_ns < min_interval_ns:
+        return False, False
+    moved = float(np.linalg.norm(np.asarray(v_ref, dtype=np.float64)
+                                 - np.asarray(last_sent_v, dtype=np.float64)))
+    return (True, True) if moved > threshold_m_s else (False, False)
+
+
 def fail_safe_text(out: StepOutput | None) -> str:
     """What a set point says of the hold: the reason, "" while flying, "starting" before the
     first tick."""

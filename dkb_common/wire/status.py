@@ -265,6 +265,8 @@ class JoystickStats(ServiceStats):
     tick_us_max: float | None = field(metadata=spec(_OPT_US))
     setpoints: int = field(metadata=spec(_COUNT))  # sent
     setpoints_withheld: int = field(metadata=spec(_COUNT))  # not sent: no vehicle clock yet
+    # of `setpoints`, those sent between the stream's because v_ref moved
+    setpoints_on_change: int = field(default=0, metadata=spec(_COUNT))
     setpoint_hz: float = field(metadata=spec(_HZ))  # over the last 64
     device_samples: int = field(metadata=spec(_COUNT))
     device_bad_datagrams: int = field(metadata=spec(_COUNT))

@@ -44,6 +44,7 @@ from dkb_common.core.joystick_step import (
     in_contact,
     note_reason,
     prepare_boundary,
+    setpoint_due,
     step,
 )
 from dkb_common.wire.messages import Boundary, HapticState, VehicleState, VelocitySetpoint
@@ -98,6 +99,10 @@ class JoystickConfig(ServiceConfig):
     haptic_hz: float = 100.0
     device: DeviceConfig
     clock_sync_period_s: float = 0.2
+    # besides the steady cmd/velocity stream: a set point as soon as v_ref has moved this much
+    # since the last one sent, at most this often (0 turns it off)
+    on_change_threshold_m_s: float = 0.01
+    on_change_max_hz: float = 250.0
 
     def __post_init__(self) -> None:
         for name in ("k1", "k2"):
@@ -112,6 +117,14 @@ class JoystickConfig(ServiceConfig):
         if not (math.isfinite(self.clock_sync_period_s) and 0.05 <= self.clock_sync_period_s
                 <= 60.0):
             raise ValueError(f"clock_sync_period_s: {self.clock_sync_period_s!r} not in [0.05, 60]")
+        if not (math.isfinite(self.on_change_threshold_m_s) and self.on_change_threshold_m_s >= 0):
+            raise ValueError(f"on_change_threshold_m_s: {self.on_change_threshold_m_s!r} must be "
+                             "finite and >= 0")
+        if not (math.isfinite(self.on_change_max_hz)
+                and (self.on_change_max_hz == 0 or SETPOINT_HZ <= self.on_change_max_hz
+                     <= self.loop_hz)):
+            raise ValueError(f"on_change_max_hz: {self.on_change_max_hz!r} not 0 or in "
+                             f"[{SETPOINT_HZ:g}, loop_hz]")
 
     def step_params(self) -> StepParams:
         return StepParams(
@@ -159,6 +172,10 @@ class JoystickNode:
         self._hp_period_ns = round(1e9 / cfg.haptic_hz)
         self._next_sp_ns = 0
         self._next_hp_ns = 0
+        self._last_sp: tuple[int, FloatArray] | None = None  # when, and the v_ref sent
+        self._on_change = 0  # set points sent on change, between the stream's
+        self._min_change_ns = (round(1e9 / cfg.on_change_max_hz) if cfg.on_change_max_hz > 0
+                               else None)
         self._last = _Tick()
         self._tick_ns: deque[int] = deque(maxlen=TICK_STATS_EVERY)
         self._ticks = 0
@@ -212,9 +229,12 @@ class JoystickNode:
             xi_applied=applied, current=None if out.fail is not None else cur, state=state,
         )
         self._note(out, now)
-        if now >= self._next_sp_ns:
-            self._next_sp_ns = max(self._next_sp_ns + self._sp_period_ns, now)
-            self._publish_setpoint(now)
+        due, changed = self._setpoint_due(now, out)
+        if due:
+            if not changed:
+                self._next_sp_ns = max(self._next_sp_ns + self._sp_period_ns, now)
+            if self._publish_setpoint(now) and changed:
+                self._on_change += 1
         if now >= self._next_hp_ns:
             self._next_hp_ns = max(self._next_hp_ns + self._hp_period_ns, now)
             self._publish_haptic(now)
@@ -240,13 +260,24 @@ class JoystickNode:
 
     # outputs
 
-    def _publish_setpoint(self, now: int) -> None:
+    def _setpoint_due(self, now: int, out: StepOutput) -> tuple[bool, bool]:
+        if self._min_change_ns is None:
+            return now >= self._next_sp_ns, False
+        last = self._last_sp
+        return setpoint_due(now, next_periodic_ns=self._next_sp_ns,
+                            last_sent_ns=None if last is None else last[0],
+                            last_sent_v=None if last is None else last[1],
+                            v_ref=out.v_ref_m_s, threshold_m_s=self.cfg.on_change_threshold_m_s,
+                            min_interval_ns=self._min_change_ns)
+
+    def _publish_setpoint(self, now: int) -> bool:
+        """Send the set point of the last tick; False when withheld (no vehicle clock yet)."""
         est = self.vehicle_clock.estimate
         if est is None:
             # no set point before the vehicle clock is known: its vehicle_stamp_ns would be a
             # base-clock time, which the executor can only drop; the vehicle holds meanwhile
             self._withheld += 1
-            return
+            return False
         t = self._last
         stamps: list[tuple[str, int]] = []
         b_stamp = 0
@@ -269,6 +300,8 @@ class JoystickNode:
         )
         self.cmd_out.put(msg)
         self._sp_rate.mark(now)
+        self._last_sp = (now, np.array(msg.velocity_body_m_s, dtype=np.float64))
+        return True
 
     def _publish_haptic(self, now: int) -> None:
         t = self._last
@@ -302,6 +335,7 @@ class JoystickNode:
             tick_us_max=tick_us[2] if tick_us is not None else None,
             setpoints=self._sp_rate.count,
             setpoints_withheld=self._withheld,
+            setpoints_on_change=self._on_change,
             setpoint_hz=self._sp_rate.hz(),
             device_samples=dev.samples,
             device_bad_datagrams=dev.bad_datagrams,

@@ -24,6 +24,7 @@ from dkb_common.core.joystick_step import (
     in_contact,
     note_reason,
     prepare_boundary,
+    setpoint_due,
     step,
 )
 from dkb_common.core.params import DKBParams
@@ -126,6 +127,31 @@ def test_fail_safe_text_names_the_hold_of_a_set_point() -> None:
     assert fail_safe_text(None) == "starting"
     assert fail_safe_text(step(inp(clock_syncs=0), P)) == "vehicle clock not synced"
     assert fail_safe_text(step(inp(), P)) == ""
+
+
+MS = 1_000_000
+
+
+@pytest.mark.parametrize(
+    ("now_ms", "last_ms", "last_v", "v", "want"),
+    [
+        (20, 0, [0.0, 0, 0], [0.0, 0, 0], (True, False)),  # the stream's grid (every 20 ms)
+        (25, 20, [0.0, 0, 0], [0.0, 0, 0], (False, False)),  # nothing moved
+        (25, 20, [0.0, 0, 0], [0.005, 0, 0], (False, False)),  # moved less than 0.01 m/s
+        (25, 20, [0.0, 0, 0], [0.02, 0, 0], (True, True)),  # moved: at once, between the grid
+        (22, 20, [0.0, 0, 0], [0.30, 0, 0], (False, False)),  # at most one per 4 ms
+        (24, 20, [0.3, 0, 0], [0.0, 0, 0], (True, True)),  # a cut to zero goes out too
+        (25, None, None, [0.3, 0, 0], (False, False)),  # nothing sent yet: wait for the grid
+    ],
+)
+def test_setpoint_due(now_ms: int, last_ms: int | None, last_v: list[float] | None,
+                      v: list[float], want: tuple[bool, bool]) -> None:
+    """A set point leaves on the 50 Hz grid, or when v_ref moved > 0.01 m/s, rate-limited."""
+    got = setpoint_due(now_ms * MS, next_periodic_ns=40 * MS if now_ms != 20 else 20 * MS,
+                       last_sent_ns=None if last_ms is None else last_ms * MS,
+                       last_sent_v=last_v, v_ref=v, threshold_m_s=0.01,
+                       min_interval_ns=4 * MS)
+    assert got == want
 
 
 def test_the_xi_reference_sits_on_the_boundary_when_the_vehicle_is_too_fast() -> None:
