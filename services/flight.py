@@ -482,6 +482,7 @@ def _services(cfg: FlightConfig, ports: Mapping[str, int],
             **base("velocity_executor"),
             "mavlink_url": f"udpout:127.0.0.1:{ports['mavlink']}",
             "flavour": cfg.flavour,
+            "max_accel_m_s2": cfg.a_max_m_s2,  # the simulated vehicle's
         },
         "sensor_publisher": {
             **base("sensor_publisher"),

@@ -183,3 +183,18 @@ def safe_output(out: TickOutput) -> tuple[Vec3, float, bool]:
     if len(out.velocity_body_m_s) != 3 or not all(math.isfinite(v) for v in values):
         return (0.0, 0.0, 0.0), 0.0, True
     return out.velocity_body_m_s, out.yaw_rate_rad_s, not out.fresh
+
+
+def limit_rise(last_m_s: Vec3, new_m_s: Vec3, dt_s: float, a_max_m_s2: float) -> Vec3:
+    """`new_m_s`, its speed rising from |last_m_s| by at most a_max * dt (the direction kept:
+    a scaled-down velocity stays in any admissible set that holds zero and the new one); a
+    lower speed passes at once. a_max 0: no limit."""
+    if a_max_m_s2 <= 0.0:
+        return new_m_s
+    speed = math.sqrt(sum(v * v for v in new_m_s))
+    cap = math.sqrt(sum(v * v for v in last_m_s)) + a_max_m_s2 * max(0.0, dt_s)
+    if speed <= cap:
+        return new_m_s
+    s = cap / speed
+    return (new_m_s[0] * s, new_m_s[1] * s, new_m_s[2] * s)
+

@@ -207,6 +207,8 @@ class ExecutorStats(ServiceStats):
     stream_send_errors: int = field(metadata=spec(_COUNT))
     holding: bool = field(metadata=spec(Bool()))  # zero velocity: no fresh set point
     holds: int = field(metadata=spec(_COUNT))  # fresh -> hold transitions (watchdog trips)
+    # outputs whose speed rise was cut to max_accel_m_s2 (a ramp, e.g. after a hold)
+    rise_limited: int = field(default=0, metadata=spec(_COUNT))
     link: str = field(metadata=spec(Str(choices=("waiting", "ok", "lost"))))
     link_malformed: int = field(metadata=spec(_COUNT))
     autopilot: str | None = field(metadata=spec(Optional(Str(choices=("px4", "ardupilot")))))

@@ -31,6 +31,7 @@ from dkb_common.core.deadman import (
     SetpointLimits,
     Verdict,
     admit,
+    limit_rise,
     safe_output,
     setpoint_from_msg,
     tick,
@@ -80,6 +81,9 @@ class VelocityExecutorConfig(ServiceConfig):
     source_forget_ms: int = 2000  # a source silent this long may restart its seq
     max_speed_m_s: float = 3.0  # set points faster than this are dropped (over_limit)
     max_yaw_rate_rad_s: float = 2.0  # likewise for |yaw rate|
+    # the commanded speed rises at most this fast, the vehicle's own acceleration (after a
+    # hold it ramps up from zero); a lower speed goes out at once. 0: no limit
+    max_accel_m_s2: float = 2.0
     arm: bool = False  # arm the vehicle when it is disarmed
     engage_mode: bool = True  # switch to GUIDED (ArduPilot) / OFFBOARD (PX4)
     reengage: bool = True  # engage again when the vehicle leaves the mode (e.g. a failsafe)
@@ -108,6 +112,8 @@ class VelocityExecutorConfig(ServiceConfig):
         if self.watchdog_ms * self.stream_hz <= 1000.0:
             raise ValueError(f"watchdog_ms: {self.watchdog_ms} must exceed one stream period")
         self.limits()  # validates max_speed_m_s, max_yaw_rate_rad_s
+        if not (math.isfinite(self.max_accel_m_s2) and 0.0 <= self.max_accel_m_s2 <= 100.0):
+            raise ValueError(f"max_accel_m_s2: {self.max_accel_m_s2!r} not in [0, 100]")
         for name in ("px4_prestream_ms", "engage_retry_ms", "link_timeout_ms"):
             value = getattr(self, name)
             if value <= 0:
@@ -215,10 +221,17 @@ class VelocityStream:
         self.state = StreamState()
         self.holding = True
         self.holds = 0  # fresh -> hold transitions (watchdog trips)
+        self._a_max = cfg.max_accel_m_s2
+        self._sent: tuple[int, tuple[float, float, float]] | None = None  # when, what
+        self.rise_limited = 0  # outputs whose speed rise was cut to max_accel_m_s2
 
     def send(self, now_ns: int) -> None:
         with self._lock:
             v, r, held = safe_output(tick(self._intake.last(), now_ns, self._params))
+            last_ns, last_v = self._sent if self._sent is not None else (now_ns, (0.0, 0.0, 0.0))
+            limited = limit_rise(last_v, v, (now_ns - last_ns) / 1e9, self._a_max)
+            self.rise_limited += limited != v
+            v = limited
             if held != self.holding:
                 if held:
                     self.holds += 1
@@ -229,6 +242,7 @@ class VelocityStream:
                 self.holding = held
             if self._link.autopilot is None:
                 return
+            self._sent = (now_ns, v)
             try:
                 self._link.send_velocity(v, r)
             except (OSError, RuntimeError, ValueError) as e:
@@ -407,6 +421,7 @@ class VelocityExecutor:
             stream_sent=stream.sent,
             stream_send_errors=stream.send_errors,
             holding=self.velocity.holding,
+            rise_limited=self.velocity.rise_limited,
             holds=self.velocity.holds,
             link=self.state.state.link.value,
             link_malformed=self.link.stats().malformed,

@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from dkb_common.core.deadman import (
     ZERO_OUTPUT,
@@ -19,11 +21,13 @@ from dkb_common.core.deadman import (
     accept,
     admit,
     judge,
+    limit_rise,
     over_limit,
     safe_output,
     setpoint_from_msg,
     tick,
 )
+from dkb_common.core.frames import Vec3
 from dkb_common.wire.messages import VelocitySetpoint
 
 MS = 1_000_000
@@ -182,3 +186,36 @@ def test_safe_output_never_sends_non_finite(out: TickOutput, expected: object) -
     """Whatever the deadman says, nothing non-finite reaches the autopilot."""
     v, r, held = safe_output(out)
     assert (tuple(np.round(v, 9)), r, held) == expected
+
+
+@pytest.mark.parametrize(
+    ("last", "new", "dt_s", "a_max", "want"),
+    [
+        ((0.0, 0.0, 0.0), (0.4, 0.0, 0.0), 0.02, 2.5, (0.05, 0.0, 0.0)),  # ramp from a hold
+        ((0.3, 0.0, 0.0), (0.4, 0.0, 0.0), 0.02, 2.5, (0.35, 0.0, 0.0)),
+        ((0.3, 0.0, 0.0), (0.32, 0.0, 0.0), 0.02, 2.5, (0.32, 0.0, 0.0)),  # within the rate
+        ((0.4, 0.0, 0.0), (0.0, 0.0, 0.0), 0.02, 2.5, (0.0, 0.0, 0.0)),  # a cut: at once
+        ((0.4, 0.0, 0.0), (0.1, 0.0, 0.0), 0.001, 2.5, (0.1, 0.0, 0.0)),
+        ((0.3, 0.0, 0.0), (0.0, 0.3, 0.0), 0.02, 2.5, (0.0, 0.3, 0.0)),  # a turn, same speed
+        ((0.0, 0.0, 0.0), (0.3, 0.4, 0.0), 0.02, 2.5, (0.03, 0.04, 0.0)),  # direction kept
+        ((0.0, 0.0, 0.0), (0.4, 0.0, 0.0), 0.02, 0.0, (0.4, 0.0, 0.0)),  # 0: no limit
+        ((0.0, 0.0, 0.0), (0.4, 0.0, 0.0), -1.0, 2.5, (0.0, 0.0, 0.0)),  # time went back
+    ],
+)
+def test_limit_rise(last: Vec3, new: Vec3, dt_s: float, a_max: float, want: Vec3) -> None:
+    """The speed rises by at most a_max * dt along the new direction; a drop passes at once."""
+    assert limit_rise(last, new, dt_s, a_max) == pytest.approx(want)
+
+
+@given(st.tuples(*[st.floats(-3, 3)] * 3), st.tuples(*[st.floats(-3, 3)] * 3),
+       st.floats(0.0, 0.1), st.floats(0.0, 10.0))
+def test_limit_rise_only_scales_down(last: Vec3, new: Vec3, dt_s: float, a_max: float) -> None:
+    """The output is the new velocity scaled by a factor in [0, 1]: never faster, never turned
+    (so it stays in any convex admissible set holding zero and the new velocity)."""
+    out = limit_rise(last, new, dt_s, a_max)
+    n = math.sqrt(sum(v * v for v in new))
+    o = math.sqrt(sum(v * v for v in out))
+    assert o <= n + 1e-12
+    if n > 0:
+        s = o / n
+        assert all(abs(out[i] - s * new[i]) <= 1e-9 for i in range(3))

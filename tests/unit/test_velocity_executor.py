@@ -7,6 +7,7 @@ without a pre-stream exactly as the emulator does.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import threading
@@ -256,8 +257,8 @@ def test_no_telemetry_no_engaging(rigs: list[Rig]) -> None:
 
 def test_setpoint_forwarded_at_once_then_watchdog_holds(rigs: list[Rig]) -> None:
     """An accepted set point goes out at once and streams until watchdog_ms pass without a new
-    one; then zero velocity (hold) streams and the hold is counted."""
-    rig = engaged_rig(rigs)
+    one; then zero velocity (hold) streams and the hold is counted (no rise limit here)."""
+    rig = engaged_rig(rigs, max_accel_m_s2=0.0)
     n = len(rig.link.sent)
     rig.send((0.3, 0.0, 0.0))
     t0 = rig.now_ns()
@@ -273,10 +274,26 @@ def test_setpoint_forwarded_at_once_then_watchdog_holds(rigs: list[Rig]) -> None
     assert is_zero(rig.link.commanded())
 
 
+def test_speed_ramps_up_at_max_accel_and_drops_at_once(rigs: list[Rig]) -> None:
+    """From a hold the commanded speed rises by max_accel_m_s2 per second (0.05 m/s per 20 ms
+    stream period at 2.5 m/s^2) up to the set point; a zero set point goes out at once."""
+    rig = engaged_rig(rigs, max_accel_m_s2=2.5)
+    n = len(rig.link.sent)
+    for _ in range(10):  # a steady 0.3 m/s push, a fresh set point every 20 ms
+        rig.send((0.3, 0.0, 0.0))
+        rig.run(STEP_MS)
+    speeds = [v[0] for _, v, _ in rig.link.sent[n:]]
+    rises = [b - a for a, b in itertools.pairwise(speeds)]
+    assert max(rises) <= 0.05 + 1e-9 and speeds[-1] == pytest.approx(0.3)
+    assert rig.ex.stats().rise_limited > 0
+    rig.send((0.0, 0.0, 0.0))
+    assert is_zero(rig.link.sent[-1][1])  # a cut is not ramped
+
+
 def test_bad_setpoints_are_dropped_and_counted(rigs: list[Rig]) -> None:
     """Stale, future, over-limit, out-of-order and undecodable set points never reach the
     autopilot; each is counted under its reason."""
-    rig = engaged_rig(rigs)
+    rig = engaged_rig(rigs, max_accel_m_s2=0.0)
     rig.send(age_ms=1000.0, source="a")
     rig.send(age_ms=-500.0, source="b")
     rig.send((5.0, 0.0, 0.0), source="c")
