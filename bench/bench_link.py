@@ -27,7 +27,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from docs_block import write_block
 
-from dkb_common.sim.link_report import union_s
+from dkb_common.sim.link_report import merged_spans, union_s
 
 ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / "docs" / "network.md"
@@ -49,14 +49,8 @@ def fly(profile: str, duration_s: float, transport: str, out: Path) -> dict[str,
 
 def held_spans(holds: list[dict[str, Any]], source: str) -> list[tuple[float, float]]:
     """The times `source` held, overlapping holds merged."""
-    spans: list[tuple[float, float]] = []
-    for a, b in sorted((h["start_s"], h["end_s"]) for h in holds
-                       if h["reason"].startswith(source + ":")):
-        if spans and a <= spans[-1][1]:
-            spans[-1] = (spans[-1][0], max(spans[-1][1], b))
-        else:
-            spans.append((a, b))
-    return spans
+    return merged_spans((h["start_s"], h["end_s"]) for h in holds
+                        if h["reason"].startswith(source + ":"))
 
 
 def notice_recover_ms(spans: list[tuple[float, float]], s: float,

@@ -21,12 +21,14 @@ class Hold:
     reason: str
     reasons: tuple[str, ...]
 
-    def as_report(self, *, t0_ns: int, t1_ns: int) -> dict[str, object]:
+    def as_report(self, source: str, *, t0_ns: int, t1_ns: int) -> dict[str, object]:
+        """Seconds since t0 (a hold running at t0 starts at 0, one still running ends at t1),
+        the reasons prefixed by `source`."""
         end = t1_ns if self.end_ns is None else self.end_ns
-        return {"start_s": round((self.start_ns - t0_ns) / 1e9, 3),
+        return {"start_s": round(max(0, self.start_ns - t0_ns) / 1e9, 3),
                 "end_s": round((end - t0_ns) / 1e9, 3),
-                "reason": self.reason,
-                "reasons": list(self.reasons)}
+                "reason": f"{source}: {self.reason}",
+                "reasons": [f"{source}: {r}" for r in self.reasons]}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -69,22 +71,24 @@ def holds_report(timelines: Iterable[HoldTimeline], *, t0_ns: int,
         for h in tl.all():
             if h.end_ns is not None and h.end_ns <= t0_ns:
                 continue  # ended before the flight began (no service was up yet)
-            entry = h.as_report(t0_ns=t0_ns, t1_ns=t1_ns)
-            entry["start_s"] = max(0.0, float(entry["start_s"]))  # type: ignore[arg-type]
-            entry["reason"] = f"{tl.source}: {h.reason}"
-            entry["reasons"] = [f"{tl.source}: {r}" for r in h.reasons]
-            out.append((h.start_ns, entry))
+            out.append((h.start_ns, h.as_report(tl.source, t0_ns=t0_ns, t1_ns=t1_ns)))
     return [e for _, e in sorted(out, key=lambda x: x[0])]
+
+
+def merged_spans(spans: Iterable[tuple[float, float]]) -> list[tuple[float, float]]:
+    """The spans in order, overlapping ones merged into one."""
+    out: list[tuple[float, float]] = []
+    for a, b in sorted(spans):
+        if out and a <= out[-1][1]:
+            out[-1] = (out[-1][0], max(out[-1][1], b))
+        else:
+            out.append((a, b))
+    return out
 
 
 def union_s(spans: Iterable[tuple[float, float]]) -> float:
     """Seconds covered by at least one of the spans (overlaps counted once)."""
-    total, end = 0.0, -math.inf
-    for a, b in sorted(spans):
-        if b > end:
-            total += b - max(a, end)
-            end = b
-    return total
+    return sum(b - a for a, b in merged_spans(spans))
 
 
 def outages_in_flight(spans_s: Sequence[tuple[float, float]], *, epoch_ns: int, t0_ns: int,
