@@ -19,6 +19,7 @@ import numpy as np
 import numpy.typing as npt
 
 MAX_ARRAY_ELEMENTS = 1 << 20  # bounds memory taken by one decoded array
+SMALL_ARRAY = 16  # arrays up to this size are checked with Python floats
 MAX_LIST_LEN = 4096
 MAX_STR_LEN = 256
 MAX_MAP_LEN = 256
@@ -61,6 +62,10 @@ class Spec:
 
     def from_wire(self, obj: Any, path: str) -> Any:
         return obj
+
+    def check_decoded(self, value: Any, path: str) -> Any:
+        """`check` of what `from_wire` returned (a spec may skip what decoding ensured)."""
+        return self.check(value, path)
 
 
 @dataclass(frozen=True)
@@ -137,6 +142,9 @@ class Optional(Spec):
     def from_wire(self, obj: Any, path: str) -> Any:
         return None if obj is None else self.inner.from_wire(obj, path)
 
+    def check_decoded(self, value: Any, path: str) -> Any:
+        return None if value is None else self.inner.check_decoded(value, path)
+
 
 @dataclass(frozen=True)
 class Array(Spec):
@@ -183,7 +191,23 @@ class Array(Spec):
             if (exp is None and got < self.min_len) or (exp is not None and got != exp):
                 raise ValueError(f"{path}: expected shape {want}, got {shape}")
 
+    def check_decoded(self, value: Any, path: str) -> Any:
+        # from_wire's array is a read-only view of the immutable payload bytes, already of this
+        # dtype and shape: only its values need checking, no copy
+        if (isinstance(value, np.ndarray) and not value.flags.writeable
+                and value.dtype == np.dtype(self.dtype).newbyteorder("=")):
+            self._check_values(value, path)
+            return value
+        return self.check(value, path)
+
     def _check_values(self, arr: npt.NDArray[Any], path: str) -> None:
+        if arr.size <= SMALL_ARRAY and not self.ranges:  # plain floats beat numpy here
+            vals = arr.ravel().tolist()
+            if not all(math.isfinite(v) for v in vals):
+                raise ValueError(f"{path}: non-finite value")
+            if vals and (min(vals) < self.lo or max(vals) > self.hi):
+                raise ValueError(f"{path}: value out of range [{self.lo}, {self.hi}]")
+            return
         if self.ranges:
             if np.any(np.isneginf(arr)):
                 raise ValueError(f"{path}: -inf range")
@@ -424,9 +448,10 @@ class Record:
             raise ValueError(f"{path}.{extra[0]}: unexpected field")
         msg = object.__new__(cls)
         for f in flds:
-            value = f.metadata["spec"].from_wire(obj[f.name], f"{path}.{f.name}")
+            spec, where = f.metadata["spec"], f"{path}.{f.name}"
+            value = spec.check_decoded(spec.from_wire(obj[f.name], where), where)
             object.__setattr__(msg, f.name, value)
-        msg._normalise(path)
+        msg._check_invariants(path)
         return msg
 
     def __eq__(self, other: object) -> bool:
