@@ -1,9 +1,10 @@
 """Benchmark of the DKB core: one joystick tick and one field build.
 
 tick: command_velocity + servo_reference, strict mode, on a 1081-ray scan (the Hokuyo at
-0.25 deg over 270 deg) of a corridor with a box, obstacles inside d_sf + d_th.
+0.25 deg over 270 deg) of a corridor with a box, obstacles inside d_sf + d_th; the pushes
+point all round, so the unobserved blend acts on those into the rear blind sector.
 field build: a 16 x 1800 = 28,800-ray 3-D field (a VLP-16 at 0.2 deg) in a cluttered room,
-built from ranges and prepared (constraints and coverage tables) for one parameter set.
+built from ranges and prepared (constraints and the observed arcs) for one parameter set.
 
     python bench/bench_core.py [--json] [--ticks N] [--write-docs]
 """
@@ -164,9 +165,9 @@ def write_docs(results: dict[str, object]) -> None:
         "|---|---|---|",
         f"| joystick tick p50 (strict, 1081 rays, {results['tick_constraints']} constraints)"
         f" | {results['tick_p50_us']} us | |",
-        f"| joystick tick p99 | {results['tick_p99_us']} us | <= 50 us |",
+        f"| joystick tick p99 | {results['tick_p99_us']} us | <= 20 us |",
         f"| 28,800-ray field built and prepared (median) | {results['field_build_ms_28800']} ms"
-        " | <= 2 ms |",
+        " | <= 1.0 ms |",
         f"| 1081-ray scan built and prepared (median) | {results['field_build_ms_1081']} ms"
         " | |",
     ])

@@ -1,6 +1,7 @@
 """dkb core: boundary math, range fields and (later) messages; imports no transport."""
 
 from dkb_common.core.dkb_math import (
+    admissible_velocity,
     bearing_angles,
     boundary,
     command_velocity,
@@ -8,13 +9,15 @@ from dkb_common.core.dkb_math import (
     project,
     servo_reference,
 )
-from dkb_common.core.field import RangeField, Segment
+from dkb_common.core.field import Coverage, RangeField, Segment
 from dkb_common.core.params import DKBParams
 
 __all__ = [
+    "Coverage",
     "DKBParams",
     "RangeField",
     "Segment",
+    "admissible_velocity",
     "bearing_angles",
     "boundary",
     "command_velocity",

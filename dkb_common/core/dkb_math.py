@@ -8,8 +8,10 @@ the Euclidean projection of k1 f_user onto C; the servo reference is k2 times th
 the vehicle velocity onto C (the god-object). This keeps inequality (11) of Lemma 2.1 at the
 nearest obstacle point whatever the approach direction.
 
-Unobserved bearings (both modes): the speed along a bearing that no sensor observes is at most
-params.unobserved_limit_m_s (0 for "blocked", unlimited for "free").
+Unobserved bearings (both modes): only the unobserved part of a velocity is limited, and
+continuously. Its horizontal part blends into params.unobserved_limit_m_s (0 for "blocked",
+unlimited for "free") over unobserved_margin_rad inside the observed azimuths; its vertical
+part is clipped to the up / down limit when +z / -z is unobserved (docs/boundary.md).
 """
 
 from __future__ import annotations
@@ -100,48 +102,148 @@ def boundary(field: RangeField, bearing: npt.ArrayLike, params: DKBParams) -> fl
 
 
 def _paper_limit(u: Vec, field: RangeField, params: DKBParams) -> Vec:
-    """Eq. 7 (and eq. 6 up to the factor k2): u if |u| <= beta/k2, else beta/k2 along u."""
+    """Eq. 7 (and eq. 6 up to the factor k2): u if |u| <= beta/k2, else beta/k2 along u.
+
+    Where the bearing of u is unobserved, lambda is taken along its horizontal bearing (a
+    planar scan's returns stand for vertical edges), and +inf if that too is unobserved: the
+    unobserved part is then limited by the blend, as in strict mode.
+    """
     e, r = _unit(u)
-    limit = params.speed_limit(_lambda_or_policy(field, e, params))
+    lam = field.lambda_along(np.array(e))
+    if math.isnan(lam):
+        h, rh = _unit((u[0], u[1], 0.0))
+        lam = field.lambda_along(np.array(h)) if rh > 0.0 else math.nan
+        if math.isnan(lam):
+            lam = math.inf
+    limit = params.speed_limit(lam)
     if r <= limit:
         return u
     return (limit * e[0], limit * e[1], limit * e[2])
 
 
-def _strict_limit(u: Vec, field: RangeField, params: DKBParams) -> Vec:
-    cons = field.constraints(
-        v_max=params.v_max, d_sf=params.d_sf, d_th=params.d_th, window_rad=params.minima_window_rad
-    )
-    v = _project(u, cons.rows, params.v_max)
+def _unobserved_part(v: Vec, field: RangeField, params: DKBParams) -> Vec:
+    """Limit only the unobserved part of v, continuously (docs/boundary.md).
+
+    Horizontal part v_h scaled by s = w + (1 - w) min(1, limit / |v_h|), w the weight of its
+    azimuth (1 deeper than the margin inside the observed arcs, 0 outside them); vertical part
+    clipped to the up / down limit when +z / -z is unobserved (a field without a single
+    valid ray, the fail-safe one, gets the policy's limit upwards too).
+    """
     limit = params.unobserved_limit_m_s
-    if not math.isinf(limit):
-        e, r = _unit(v)
-        if r > limit and not field.observes(e):
-            s = limit / r
-            v = (v[0] * s, v[1] * s, v[2] * s)
-    return v
+    vx, vy, vz = v
+    cov = field.coverage()
+    if vz > 0.0:
+        if not cov.up:  # with no valid ray at all (fail safe) the climb cap does not apply
+            vz = min(vz, limit if cov.blind else params.unobserved_up_limit_m_s)
+    elif vz < 0.0 and not cov.down:
+        vz = max(vz, -limit)
+    if not cov.all_round:
+        rh2 = vx * vx + vy * vy
+        if rh2 > limit * limit:
+            w = cov.weight(math.atan2(vy, vx), params.unobserved_margin_rad)
+            if w < 1.0:
+                s = w + (1.0 - w) * (limit / math.sqrt(rh2))
+                vx, vy = vx * s, vy * s
+    return (vx, vy, vz)
 
 
-def command_velocity(f_user: npt.ArrayLike, field: RangeField, params: DKBParams) -> FloatArray:
-    """Eq. 7 in paper mode; in strict mode the projection of k1 f_user onto C (m/s, body frame)."""
+def _strict_limit(u: Vec, field: RangeField, params: DKBParams, scale: float) -> Vec:
+    """P_C+(B(P_C(u))): the projection, the unobserved blend B, and into C+ if B left it.
+
+    C+ is C with every negative b_j raised to 0 (it holds v = 0). Where every constraint is
+    horizontal or vertical (planar scans as columns, vertical rangefinders) the blend only
+    slows each part and stays in C+; the outer projection acts only for tilted constraints (a
+    3-D sensor), never towards a return, and is the identity on C+. All scaled by `scale`.
+    """
+    cons = field.constraints_for(params)
+    v_max = params.v_max
+    if scale == 1.0:
+        v = _project(u, cons.rows, v_max)
+    else:
+        p = _project((u[0] / scale, u[1] / scale, u[2] / scale), cons.rows, v_max)
+        v = (p[0] * scale, p[1] * scale, p[2] * scale)
+    b = _unobserved_part(v, field, params)
+    if b == v:
+        return v
+    rows = cons.rows_nonneg
+    if _feasible(b, rows, v_max, _FEAS_TOL, scale):
+        return b
+    p = _project((b[0] / scale, b[1] / scale, b[2] / scale), rows, v_max)
+    return (p[0] * scale, p[1] * scale, p[2] * scale)
+
+
+def _scale(params: DKBParams, v_max_m_s: float | None) -> float:
+    """v_max_m_s / params.v_max, checked: the factor the whole boundary shrinks by."""
+    if v_max_m_s is None:
+        return 1.0
+    vm = v_max_m_s
+    if isinstance(vm, bool) or not isinstance(vm, (int, float)) or not math.isfinite(vm):
+        raise ValueError(f"v_max_m_s: expected a finite number, got {vm!r}")
+    if not 0.0 <= vm <= params.v_max:
+        raise ValueError(f"v_max_m_s: must be in [0, v_max {params.v_max!r}], got {vm!r}")
+    return float(vm) / params.v_max
+
+
+def _limited(u: Vec, field: RangeField, params: DKBParams, scale: float, strict: bool) -> Vec:
+    """The mode's limit of a velocity u with the boundary shrunk by `scale`."""
+    if scale == 0.0:
+        return (0.0, 0.0, 0.0)
+    if strict:
+        return _strict_limit(u, field, params, scale)
+    if scale == 1.0:
+        p = _paper_limit(u, field, params)
+    else:  # eq. 7 with v_max * scale: every limit scales
+        q = _paper_limit((u[0] / scale, u[1] / scale, u[2] / scale), field, params)
+        p = (q[0] * scale, q[1] * scale, q[2] * scale)
+    return _unobserved_part(p, field, params)
+
+
+def command_velocity(
+    f_user: npt.ArrayLike,
+    field: RangeField,
+    params: DKBParams,
+    *,
+    v_max_m_s: float | None = None,
+) -> FloatArray:
+    """Eq. 7 in paper mode; in strict mode the projection of k1 f_user onto C (m/s, body frame).
+
+    `v_max_m_s`: a smaller v_max for this call; the whole boundary shrinks with it (the ball
+    and every b_j), without rebuilding the prepared constraints.
+    """
     f = _vec3(f_user, "f_user")
     u = (params.k1 * f[0], params.k1 * f[1], params.k1 * f[2])
-    if params.mode == "paper":
-        return np.array(_paper_limit(u, field, params))
-    return np.array(_strict_limit(u, field, params))
+    strict = params.mode != "paper"
+    return np.array(_limited(u, field, params, _scale(params, v_max_m_s), strict))
 
 
-def servo_reference(v: npt.ArrayLike, field: RangeField, params: DKBParams) -> FloatArray:
+def servo_reference(
+    v: npt.ArrayLike,
+    field: RangeField,
+    params: DKBParams,
+    *,
+    v_max_m_s: float | None = None,
+) -> FloatArray:
     """Eq. 6 in paper mode; in strict mode k2 times the projection of v onto C (joystick, m)."""
-    w = _limited_velocity(_vec3(v, "v"), field, params)
+    strict = params.mode != "paper"
+    w = _limited(_vec3(v, "v"), field, params, _scale(params, v_max_m_s), strict)
     k2 = params.k2
     return np.array([k2 * w[0], k2 * w[1], k2 * w[2]])
 
 
-def _limited_velocity(v: Vec, field: RangeField, params: DKBParams) -> Vec:
-    if params.mode == "paper":
-        return _paper_limit(v, field, params)
-    return _strict_limit(v, field, params)
+def admissible_velocity(
+    v: npt.ArrayLike,
+    field: RangeField,
+    params: DKBParams,
+    *,
+    v_max_m_s: float | None = None,
+) -> FloatArray:
+    """The strict rule applied to a velocity (k1 = 1, whatever params.mode): m/s, body frame.
+
+    What an onboard guard applies to a set point: the projection onto C (shrunk to
+    `v_max_m_s` if given) with the unobserved blend; it only slows or turns away from returns.
+    """
+    u = _vec3(v, "v")
+    return np.array(_limited(u, field, params, _scale(params, v_max_m_s), True))
 
 
 # -- projection onto C ----------------------------------------------------------------------
@@ -228,8 +330,13 @@ def _candidates(u: Vec, active: Sequence[Row], v_max: float) -> list[Vec]:
     return out
 
 
-def _feasible(v: Vec, rows: Sequence[Row], v_max: float, tol: float) -> bool:
+def _feasible(
+    v: Vec, rows: Sequence[Row], v_max: float, tol: float, scale: float = 1.0
+) -> bool:
+    """v in scale * C (within tol)."""
     x, y, z = v
+    if scale != 1.0:
+        x, y, z = x / scale, y / scale, z / scale
     if x * x + y * y + z * z > v_max * v_max * (1.0 + 1e-12) + tol:
         return False
     for r in rows:

@@ -11,6 +11,7 @@ negative value is an invalid reading, so that ray is unobserved.
 from __future__ import annotations
 
 import math
+from bisect import bisect_right
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -18,6 +19,8 @@ from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
+
+from dkb_common.core.params import DKBParams
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -63,55 +66,93 @@ def _check_coverage(coverage_rad: float, where: str) -> float:
     return c
 
 
+_SHIFTS_MAX = 8  # windows up to this half width across rows: shifted copies, no padding
+
+
+def _pad_along(arr: FloatArray, ax: int, w: int, wrap: bool) -> FloatArray:
+    """arr with w entries added at both ends of axis `ax`: +inf, or the other end if `wrap`."""
+    n = arr.shape[ax]
+    if wrap and n > 1:
+        if w <= n:
+            head = np.take(arr, np.arange(n - w, n), axis=ax)
+            tail = np.take(arr, np.arange(w), axis=ax)
+            return np.concatenate([head, arr, tail], axis=ax)
+        wrapped: FloatArray = np.take(arr, np.arange(-w, n + w) % n, axis=ax)  # more than once
+        return wrapped
+    shape = list(arr.shape)
+    shape[ax] = n + 2 * w
+    padded = np.full(shape, np.inf)
+    padded[(slice(None),) * ax + (slice(w, w + n),)] = arr
+    return padded
+
+
 def sliding_min(
     a: FloatArray, half_width: int, *, axis: int = -1, wrap: bool = False
 ) -> FloatArray:
     """Minimum over the window [i - half_width, i + half_width] along `axis`.
 
     Outside the array the window sees +inf, or the other end of the array when `wrap`.
-    Doubling: log2(window) vectorised passes.
+    Doubling: log2(window) vectorised passes over one contiguous padded array.
     """
-    a = np.ascontiguousarray(np.moveaxis(np.asarray(a, dtype=np.float64), axis, -1))
-    n = a.shape[-1]
+    arr = np.asarray(a, dtype=np.float64)
+    ax = axis % arr.ndim
+    n = arr.shape[ax]
     w = int(half_width)
     if w <= 0 or n == 0:
-        return np.moveaxis(a.copy(), -1, axis)
+        return arr.copy()
     length = 2 * w + 1
-    if wrap and n > 1:
-        reps = -(-w // n)  # enough copies for windows wider than the array
-        tiled = np.concatenate([a] * reps, axis=-1) if reps > 1 else a
-        padded = np.concatenate([tiled[..., -w:], a, tiled[..., :w]], axis=-1)
-    else:
-        pad = np.full((*a.shape[:-1], w), np.inf)
-        padded = np.concatenate([pad, a, pad], axis=-1)
-    m, span = padded, 1
-    while 2 * span <= length:  # m[i] = min(padded[i : i + 2 span])
-        m = np.minimum(m[..., :-span], m[..., span:])
-        span *= 2
-    out = np.minimum(m[..., :n], m[..., length - span : length - span + n])
-    return np.moveaxis(out, -1, axis)
+    if ax != arr.ndim - 1 and not wrap and w <= _SHIFTS_MAX:
+        # a short window across rows: the minimum with each shifted copy, in place
+        out: FloatArray = arr.copy()
+        pre = (slice(None),) * ax
+        for d in range(1, min(w, n - 1) + 1):
+            head, tail = (*pre, slice(d, None)), (*pre, slice(None, -d))
+            np.minimum(out[head], arr[tail], out=out[head])
+            np.minimum(out[tail], arr[head], out=out[tail])
+        return out
+    padded = _pad_along(arr, ax, w, wrap)
+    # the passes ping-pong between two buffers: fresh large arrays cost page faults
+    spare = np.empty_like(padded)
+    if ax == arr.ndim - 1:
+        # along the flat array: a window never reads past its own row (row length n + 2w)
+        m, o = padded.reshape(-1), spare.reshape(-1)
+        size, span = m.size, 1
+        while 2 * span <= length:  # m[i] = min(flat[i : i + 2 span])
+            np.minimum(m[: size - span], m[span:size], out=o[: size - span])
+            m, o, size, span = o, m, size - span, span * 2
+        m[size:] = np.inf
+        rows, free = m.reshape(padded.shape), o.reshape(padded.shape)
+        return np.minimum(rows[..., :n], rows[..., length - span : length - span + n],
+                          out=free[..., :n])
+    pre = (slice(None),) * ax
+    m, o = padded, spare
+    size, span = padded.shape[ax], 1
+    while 2 * span <= length:  # the same along axis `ax`: slices of whole rows
+        np.minimum(m[(*pre, slice(0, size - span))], m[(*pre, slice(span, size))],
+                   out=o[(*pre, slice(0, size - span))])
+        m, o, size, span = o, m, size - span, span * 2
+    along: FloatArray = np.minimum(
+        m[(*pre, slice(0, n))], m[(*pre, slice(length - span, length - span + n))]
+    )
+    return along
 
 
 def _run_middles(mask: BoolArray, values: FloatArray) -> BoolArray:
     """Keep only the middle element of each run of equal `values` where `mask` holds (last axis)."""
+    out = np.zeros(mask.shape, dtype=bool)
     if mask.size == 0:
-        return mask
-    m = mask.reshape(-1, mask.shape[-1])
-    v = values.reshape(-1, values.shape[-1])
-    same = np.zeros_like(m)
-    same[:, 1:] = m[:, 1:] & m[:, :-1] & (v[:, 1:] == v[:, :-1])
-    starts = m & ~same
-    out = np.zeros_like(m)
-    rows, cols = np.nonzero(starts)
-    if rows.size == 0:
-        return out.reshape(mask.shape)
-    # run length: count of consecutive `same` after each start
-    run_id = np.cumsum(starts.ravel()) - 1
-    in_run = (m.ravel() & (starts.ravel() | same.ravel()))
-    lengths = np.bincount(run_id[in_run], minlength=rows.size)
-    mid = cols + (lengths - 1) // 2
-    out[rows, mid] = True
-    return out.reshape(mask.shape)
+        return out
+    cols = mask.shape[-1]
+    idx = np.flatnonzero(mask)  # row-major: a run is consecutive indices in one row
+    if idx.size == 0:
+        return out
+    v = values.reshape(-1)[idx]
+    same = np.zeros(idx.size, dtype=bool)
+    same[1:] = (idx[1:] == idx[:-1] + 1) & (idx[1:] % cols != 0) & (v[1:] == v[:-1])
+    starts = np.flatnonzero(~same)
+    lengths = np.diff(np.append(starts, idx.size))
+    out.reshape(-1)[idx[starts + (lengths - 1) // 2]] = True
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -120,7 +161,9 @@ class Segment:
 
     kind: SegmentKind
     ranges: FloatArray  # sensor ranges, shape (n,) or (rows, cols) for a grid
-    sensor_dirs: FloatArray  # (N, 3) unit vectors in the sensor frame
+    # (N, 3) unit vectors in the sensor frame; a grid may give (0, 3): they follow from its
+    # angles, and only the rays asked for are computed (`sensor_dirs_at`)
+    sensor_dirs: FloatArray
     rotation: FloatArray  # sensor -> body
     offset: FloatArray  # sensor origin in the body frame, metres
     coverage_rad: float
@@ -138,17 +181,17 @@ class Segment:
     def __post_init__(self) -> None:
         flat = self.ranges.reshape(-1)
         valid = flat > 0.0  # rejects nan, -inf, zero, negative; keeps +inf
-        free_or_bad = np.where(valid, np.inf, np.nan)
-        finite = valid & (flat < np.inf)
         if np.any(self.offset):
+            free_or_bad = np.where(valid, np.inf, np.nan)
+            finite = valid & (flat < np.inf)
             # lambda = |o + r d_body|, with d_body . o = d_sensor . (R^T o)
-            od = self.sensor_dirs @ (self.rotation.T @ self.offset)
+            od = self.sensor_dirs_at(np.arange(flat.size)) @ (self.rotation.T @ self.offset)
             r0 = np.where(finite, flat, 0.0)
             o2 = float(self.offset @ self.offset)
             lam = np.sqrt(np.maximum(r0 * r0 + 2.0 * r0 * od + o2, 0.0))
             lambdas = np.where(finite, lam, free_or_bad)
-        else:
-            lambdas = np.where(finite, flat, free_or_bad)
+        else:  # the range itself: finite, +inf (free), or nan (invalid)
+            lambdas = np.where(valid, flat, np.nan)
         object.__setattr__(self, "valid", valid)
         object.__setattr__(self, "lambdas", lambdas)
         object.__setattr__(self, "_cos_c", math.cos(self.coverage_rad))
@@ -156,9 +199,19 @@ class Segment:
         rt = tuple(tuple(float(x) for x in row) for row in self.rotation.T)
         object.__setattr__(self, "_rt", rt)
 
+    def sensor_dirs_at(self, idx: npt.NDArray[np.int64]) -> FloatArray:
+        """Sensor-frame unit vectors of the rays `idx`."""
+        if self.kind != "grid" or self.sensor_dirs.shape[0] == self.ranges.size:
+            return self.sensor_dirs[idx]
+        cols = self.ranges.shape[1]
+        el = self.elevation_min_rad + self.elevation_increment_rad * (idx // cols)
+        az = self.angle_min_rad + self.angle_increment_rad * (idx % cols)
+        ce = np.cos(el)
+        return np.stack([ce * np.cos(az), ce * np.sin(az), np.sin(el)], axis=-1)
+
     def directions_at(self, idx: npt.NDArray[np.int64]) -> FloatArray:
         """Body-frame bearings eta_i of the rays `idx` (towards the return where there is one)."""
-        d = self.sensor_dirs[idx] @ self.rotation.T
+        d = self.sensor_dirs_at(idx) @ self.rotation.T
         if not np.any(self.offset):
             return d
         r = self.ranges.reshape(-1)[idx]
@@ -173,22 +226,20 @@ class Segment:
         return self.directions_at(np.arange(self.size))
 
     @cached_property
-    def _cum_valid(self) -> npt.NDArray[np.int64]:
-        """Prefix counts of valid rays (a summed-area table for a grid)."""
+    def _cum_list(self) -> list[int]:
+        """Prefix counts of valid rays (planar and loose rays; a grid slices its mask)."""
         if self.kind == "grid":
-            rows, cols = self.ranges.shape
-            cum = np.zeros((rows + 1, cols + 1), dtype=np.int64)
-            cum[1:, 1:] = np.cumsum(np.cumsum(self.valid.reshape(rows, cols), 0), 1)
-            return cum
-        return np.concatenate([[0], np.cumsum(self.valid)])
+            return []
+        counts: list[int] = np.concatenate([[0], np.cumsum(self.valid)]).tolist()
+        return counts
 
     @cached_property
-    def _cum_list(self) -> list[int]:
-        return self._cum_valid.tolist() if self.kind != "grid" else []
+    def _valid_grid(self) -> BoolArray:
+        return self.valid.reshape(self.ranges.shape)
 
     def prepare_coverage(self) -> None:
         """Build the coverage tables now rather than on the first query."""
-        _ = self._cum_valid, self._cum_list
+        _ = self._cum_list
 
     @property
     def size(self) -> int:
@@ -266,9 +317,7 @@ class Segment:
         c0, c1 = max(c0, 0), min(c1, cols - 1)
         if r1 < r0 or c1 < c0:
             return False
-        s = self._cum_valid
-        total = s[r1 + 1, c1 + 1] - s[r0, c1 + 1] - s[r1 + 1, c0] + s[r0, c0]
-        return int(total) > 0
+        return bool(self._valid_grid[r0 : r1 + 1, c0 : c1 + 1].any())
 
     def observes(self, eta_body: Sequence[float] | FloatArray) -> bool:
         """True if some valid ray of this segment lies within coverage_rad of the bearing."""
@@ -322,6 +371,139 @@ class Segment:
         return float(self.lambdas[i])
 
 
+def _merge_arcs(lo: FloatArray, hi: FloatArray) -> list[tuple[float, float]]:
+    """Union of azimuth arcs [lo_i, hi_i] (radians, any turn) as sorted disjoint arcs in
+    [0, 2 pi), an arc across azimuth 0 given with a negative start; [(0, 2 pi)] for all round."""
+    if lo.size == 0:
+        return []
+    if float(np.max(hi - lo)) >= _TWO_PI:
+        return [(0.0, _TWO_PI)]
+    shift = np.floor(lo / _TWO_PI) * _TWO_PI
+    pieces: list[tuple[float, float]] = []
+    for a, b in zip((lo - shift).tolist(), (hi - shift).tolist(), strict=True):  # a in [0, 2 pi)
+        if b > _TWO_PI:  # split an arc across 2 pi
+            pieces += [(a, _TWO_PI), (0.0, b - _TWO_PI)]
+        else:
+            pieces.append((a, b))
+    pieces.sort()
+    arcs = [pieces[0]]
+    for a, b in pieces[1:]:
+        last_a, last_b = arcs[-1]
+        if a <= last_b:
+            if b > last_b:
+                arcs[-1] = (last_a, b)
+        else:
+            arcs.append((a, b))
+    if len(arcs) == 1 and arcs[0][0] <= 0.0 and arcs[0][1] >= _TWO_PI:
+        return [(0.0, _TWO_PI)]
+    if len(arcs) > 1 and arcs[0][0] <= 0.0 and arcs[-1][1] >= _TWO_PI:
+        arcs[0] = (arcs[-1][0] - _TWO_PI, arcs[0][1])  # one arc across azimuth 0
+        arcs.pop()
+    return arcs
+
+
+def _uniform_arcs(
+    cols: npt.NDArray[np.int64], az0: float, inc: float, sign: float, c: float
+) -> tuple[FloatArray, FloatArray]:
+    """Arcs of rays at body azimuths az0 + sign * inc * k (k in `cols`, sorted), each +-c wide."""
+    if cols.size == 0:
+        return np.zeros(0), np.zeros(0)
+    gap = np.flatnonzero(np.diff(cols) * inc > 2.0 * c)  # ray arcs that do not touch
+    first = cols[np.concatenate([[0], gap + 1])]
+    last = cols[np.concatenate([gap, [cols.size - 1]])]
+    a, b = az0 + sign * inc * first, az0 + sign * inc * last
+    return np.minimum(a, b) - c, np.maximum(a, b) + c
+
+
+def _horizontal_arcs(seg: Segment) -> tuple[FloatArray, FloatArray]:
+    """Body azimuth arcs (lo, hi) that the segment observes at elevation 0."""
+    rot, c = seg.rotation, seg.coverage_rad
+    empty = np.zeros(0)
+    if not np.any(seg.valid):
+        return empty, empty
+    upright = abs(abs(float(rot[2, 2])) - 1.0) < 1e-9  # sensor z along body +-z
+    yaw = math.atan2(float(rot[1, 0]), float(rot[0, 0]))
+    sign = 1.0 if float(rot[2, 2]) > 0.0 else -1.0
+    if seg.kind == "planar" and seg.angle_increment_rad != 0.0 and upright:
+        # observes() at elevation 0 takes each valid ray's +-c
+        return _uniform_arcs(np.flatnonzero(seg.valid), yaw + sign * seg.angle_min_rad,
+                             seg.angle_increment_rad, sign, c)
+    if seg.kind == "rays" or (seg.kind == "planar" and seg.angle_increment_rad == 0.0):
+        d = seg.sensor_dirs[seg.valid] @ rot.T
+        cos_el = np.hypot(d[:, 0], d[:, 1])
+        near = cos_el > math.cos(c)  # within c of the horizontal plane
+        if not np.any(near):
+            return empty, empty
+        az = np.arctan2(d[near, 1], d[near, 0])
+        half = np.arccos(np.minimum(1.0, math.cos(c) / cos_el[near]))
+        return az - half, az + half
+    if seg.kind == "grid" and sign > 0.0 and upright:
+        e0, ei = seg.elevation_min_rad, seg.elevation_increment_rad
+        rows = seg.ranges.shape[0]
+        r0 = max(math.ceil((-c - e0) / ei - 1e-9), 0)
+        r1 = min(math.floor((c - e0) / ei + 1e-9), rows - 1)
+        if r1 < r0:
+            return empty, empty
+        cols = np.flatnonzero(np.any(seg.valid.reshape(seg.ranges.shape)[r0 : r1 + 1], axis=0))
+        return _uniform_arcs(cols, yaw + seg.angle_min_rad, seg.angle_increment_rad, 1.0, c)
+    # any other mounting: sample the segment's own coverage test every 0.25 deg
+    step = math.radians(0.25)
+    az = step * np.arange(round(_TWO_PI / step))
+    seen = np.array([seg.observes((math.cos(a), math.sin(a), 0.0)) for a in az])
+    return az[seen] - step / 2, az[seen] + step / 2
+
+
+@dataclass(frozen=True, eq=False)
+class Coverage:
+    """What a field observes, prepared for the tick: horizontal arcs and the vertical axis.
+
+    `arc_lo`/`arc_hi`: sorted disjoint azimuth arcs (radians) observed at elevation 0, in
+    [0, 2 pi) but for one arc across azimuth 0, which starts below 0. `up`, `down`: whether
+    the bearings +z and -z are observed; `blind`: no valid ray at all (an empty field).
+    """
+
+    arc_lo: tuple[float, ...]
+    arc_hi: tuple[float, ...]
+    up: bool
+    down: bool
+    blind: bool = False
+    all_round: bool = field(init=False)  # every horizontal bearing observed
+
+    def __post_init__(self) -> None:
+        full = len(self.arc_lo) == 1 and self.arc_hi[0] - self.arc_lo[0] >= _TWO_PI
+        object.__setattr__(self, "all_round", full)
+
+    def narrowest_half_width_rad(self) -> float:
+        """Half the width of the narrowest observed arc (inf if none or all round)."""
+        if not self.arc_lo or self.all_round:
+            return math.inf
+        return min(0.5 * (b - a) for a, b in zip(self.arc_lo, self.arc_hi, strict=True))
+
+    def weight(self, azimuth_rad: float, margin_rad: float) -> float:
+        """w in [0, 1]: 0 outside the observed arcs, 1 deeper than the margin inside one.
+
+        The margin of an arc narrower than two margins is its half width, so a narrow beam
+        passes in full at its centre. Continuous, with slope at most 1 / margin.
+        """
+        lo, hi = self.arc_lo, self.arc_hi
+        if not lo:
+            return 0.0
+        if self.all_round:
+            return 1.0
+        x = azimuth_rad % _TWO_PI
+        i = bisect_right(lo, x) - 1
+        if i < 0 or x > hi[i]:
+            if lo[0] < 0.0 and x - _TWO_PI >= lo[0]:
+                i, x = 0, x - _TWO_PI  # inside the arc across azimuth 0
+            else:
+                return 0.0
+        a, b = lo[i], hi[i]
+        m = min(margin_rad, 0.5 * (b - a))
+        if m <= 0.0:
+            return 0.0
+        return min(1.0, (x - a) / m, (b - x) / m)
+
+
 @dataclass(frozen=True, eq=False)
 class Constraints:
     """Strict-mode half-spaces <v, n_j> <= b_j, prepared for one field and one parameter set."""
@@ -330,12 +512,14 @@ class Constraints:
     lambdas: FloatArray  # (m,)
     bounds: FloatArray  # (m,) b_j = v_max (lambda_j - d_sf) / d_th
     rows: tuple[tuple[float, float, float, float], ...]  # (nx, ny, nz, b) as floats for the tick
+    # the same with every b_j < 0 raised to 0: C+, which always holds v = 0
+    rows_nonneg: tuple[tuple[float, float, float, float], ...]
 
 
 class RangeField:
     """Rays (eta_i, lambda_i) in the body frame, fused from one or more sensors."""
 
-    __slots__ = ("_cache", "segments")
+    __slots__ = ("_cache", "_coverage", "_last", "segments")
 
     def __init__(
         self,
@@ -347,6 +531,8 @@ class RangeField:
     ) -> None:
         """Loose rays: `directions` (N, 3) unit vectors in the body frame, `ranges` (N,) metres."""
         self._cache: dict[tuple[float, float, float, float], Constraints] = {}
+        self._coverage: Coverage | None = None
+        self._last: tuple[object, Constraints] | None = None  # (params, their constraints)
         if segments is not None:
             if directions is not None or ranges is not None:
                 raise ValueError("RangeField: give either rays or segments, not both")
@@ -464,16 +650,7 @@ class RangeField:
         elev = e0 + ei * np.arange(r.shape[0])
         if elev[0] < -math.pi / 2 - 1e-9 or elev[-1] > math.pi / 2 + 1e-9:
             raise ValueError(f"{where}: elevations must lie within [-pi/2, pi/2]")
-        az = a0 + ai * np.arange(r.shape[1])
-        ce, se = np.cos(elev)[:, None], np.sin(elev)[:, None]
-        dirs = np.stack(
-            [
-                (ce * np.cos(az)[None, :]).ravel(),
-                (ce * np.sin(az)[None, :]).ravel(),
-                np.broadcast_to(se, r.shape).ravel(),
-            ],
-            axis=1,
-        )
+        dirs = np.zeros((0, 3))  # from the angles, ray by ray when asked (sensor_dirs_at)
         seg = Segment(
             kind="grid",
             ranges=r.copy(),
@@ -550,11 +727,43 @@ class RangeField:
                     best = lam
         return best
 
+    def coverage(self) -> Coverage:
+        """The observed horizontal arcs and vertical axis, computed once per field."""
+        cov = self._coverage
+        if cov is None:
+            los, his = [], []
+            for seg in self.segments:
+                lo, hi = _horizontal_arcs(seg)
+                los.append(lo)
+                his.append(hi)
+            arcs = _merge_arcs(np.concatenate(los), np.concatenate(his)) if los else []
+            cov = Coverage(
+                arc_lo=tuple(a for a, _ in arcs),
+                arc_hi=tuple(b for _, b in arcs),
+                up=self.observes((0.0, 0.0, 1.0)),
+                down=self.observes((0.0, 0.0, -1.0)),
+                blind=not any(bool(np.any(seg.valid)) for seg in self.segments),
+            )
+            self._coverage = cov
+        return cov
+
     def min_range(self) -> float:
         """Smallest valid range in the field (inf if none)."""
         lam = self.lambdas
         ok = lam[~np.isnan(lam)]
         return float(ok.min()) if ok.size else math.inf
+
+    def constraints_for(self, params: DKBParams) -> Constraints:
+        """constraints() for a parameter set; the last one asked for is kept for the tick."""
+        last = self._last
+        if last is not None and last[0] is params:
+            return last[1]
+        cons = self.constraints(
+            v_max=params.v_max, d_sf=params.d_sf, d_th=params.d_th,
+            window_rad=params.minima_window_rad,
+        )
+        self._last = (params, cons)
+        return cons
 
     def constraints(
         self, *, v_max: float, d_sf: float, d_th: float, window_rad: float
@@ -570,13 +779,16 @@ class RangeField:
             idx = s.local_minima(window_rad, below)
             normals.append(s.directions_at(idx))
             lambdas.append(s.lambdas[idx])
-            s.prepare_coverage()
         n = np.concatenate(normals) if normals else np.zeros((0, 3))
         lam = np.concatenate(lambdas) if lambdas else np.zeros(0)
         b = v_max * (lam - d_sf) / d_th
         rows = tuple(
             (float(x), float(y), float(z), float(bb)) for (x, y, z), bb in zip(n, b, strict=True)
         )
-        prepared = Constraints(normals=n, lambdas=lam, bounds=b, rows=rows)
+        rows_nonneg = tuple((x, y, z, bb if bb > 0.0 else 0.0) for x, y, z, bb in rows)
+        prepared = Constraints(
+            normals=n, lambdas=lam, bounds=b, rows=rows, rows_nonneg=rows_nonneg
+        )
+        self.coverage()
         self._cache[key] = prepared
         return prepared

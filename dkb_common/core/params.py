@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Literal
 
 Mode = Literal["strict", "paper"]
@@ -33,6 +34,11 @@ class DKBParams:
     unobserved: what bearings no sensor observes allow. "blocked" (default): no motion into
         them; "capped": at most `unobserved_speed_m_s` into them; "free": treated as clear.
     unobserved_speed_m_s: speed allowed into unobserved bearings under "capped".
+    unobserved_margin_rad: the horizontal part of a velocity passes in full only deeper than
+        this inside the observed azimuths; towards the edge of an unobserved sector it blends
+        linearly into the policy's limit (docs/boundary.md, "Unobserved bearings").
+    unobserved_up_m_s: climb speed allowed when nothing observes straight up; None: the
+        policy's limit, as every other unobserved direction.
     minima_window_rad: angular radius within which a ray must be the nearest return to give a
         constraint in strict mode (one constraint per locally nearest obstacle point).
     """
@@ -46,9 +52,12 @@ class DKBParams:
     unobserved: Unobserved = "blocked"
     unobserved_speed_m_s: float = 0.1
     minima_window_rad: float = math.radians(10.0)
+    unobserved_margin_rad: float = math.radians(10.0)
+    unobserved_up_m_s: float | None = None
 
     def __post_init__(self) -> None:
-        for name in ("k1", "k2", "v_max", "d_sf", "d_th", "minima_window_rad"):
+        for name in ("k1", "k2", "v_max", "d_sf", "d_th", "minima_window_rad",
+                     "unobserved_margin_rad"):
             _positive(name, getattr(self, name))
         if self.mode not in MODES:
             raise ValueError(f"DKBParams.mode: expected one of {MODES}, got {self.mode!r}")
@@ -64,6 +73,21 @@ class DKBParams:
             raise ValueError(
                 f"DKBParams.unobserved_speed_m_s: {s!r} exceeds v_max {self.v_max!r}"
             )
+        if self.unobserved_margin_rad > math.pi / 2:
+            raise ValueError(
+                "DKBParams.unobserved_margin_rad: must be <= pi/2, "
+                f"got {self.unobserved_margin_rad!r}"
+            )
+        up = self.unobserved_up_m_s
+        if up is not None:
+            if isinstance(up, bool) or not isinstance(up, (int, float)) or not math.isfinite(up):
+                raise ValueError(
+                    f"DKBParams.unobserved_up_m_s: expected None or a number, got {up!r}"
+                )
+            if not 0.0 <= up <= self.v_max:
+                raise ValueError(
+                    f"DKBParams.unobserved_up_m_s: must be in [0, v_max {self.v_max!r}], got {up!r}"
+                )
         if self.minima_window_rad > math.pi:
             raise ValueError(
                 f"DKBParams.minima_window_rad: must be <= pi, got {self.minima_window_rad!r}"
@@ -74,7 +98,7 @@ class DKBParams:
         """Returns with lambda below this can bind; the others are implied by |v| <= v_max."""
         return self.d_sf + self.d_th
 
-    @property
+    @cached_property
     def unobserved_limit_m_s(self) -> float:
         """Speed allowed into an unobserved bearing under the configured policy."""
         if self.unobserved == "blocked":
@@ -82,6 +106,13 @@ class DKBParams:
         if self.unobserved == "capped":
             return self.unobserved_speed_m_s
         return math.inf
+
+    @cached_property
+    def unobserved_up_limit_m_s(self) -> float:
+        """Climb speed allowed when nothing observes straight up."""
+        if self.unobserved_up_m_s is None:
+            return self.unobserved_limit_m_s
+        return float(self.unobserved_up_m_s)
 
     def speed_limit(self, lambda_m: float) -> float:
         """beta / k2 of eq. 5: the speed allowed towards a return at range lambda_m."""

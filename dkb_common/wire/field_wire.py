@@ -12,7 +12,8 @@
   +inf as "no return"; a field built from float32 ranges (every RangeScan) is exact.
 - `field_from_scan(RangeScan)` is the field of one sensor's scan (a one-ray scan is a
   single-beam ranger); `params_to_wire` / `params_from_wire` carry the DKB parameters of the
-  boundary service in `Boundary.params` (k1 and k2 stay with the joystick);
+  boundary service in `Boundary.params` (k1 and k2 stay with the joystick; a parameter that
+  is None, `unobserved_up_m_s` by default, is left out);
   `motion_compensation` is the transform that latency compensation hands to
   `RangeField.transformed`.
 
@@ -42,7 +43,11 @@ PARAM_FIELDS: dict[str, str] = {
     "unobserved": "unobserved",
     "unobserved_speed_m_s": "unobserved_speed_m_s",
     "minima_window_rad": "minima_window_rad",
+    "unobserved_margin_rad": "unobserved_margin_rad",
+    "unobserved_up_m_s": "unobserved_up_m_s",
 }
+#: Keys that may be left out: the parameter is then None (absent: the policy's limit).
+OPTIONAL_PARAMS: frozenset[str] = frozenset({"unobserved_up_m_s"})
 _STR_PARAMS = {"mode": MODES, "unobserved": UNOBSERVED_POLICIES}
 
 
@@ -185,17 +190,19 @@ def field_from_scan(scan: RangeScan) -> RangeField:
 
 
 def params_to_wire(params: DKBParams) -> dict[str, float | str]:
-    """Boundary.params: the DKB parameters of the boundary (not k1, k2)."""
+    """Boundary.params: the DKB parameters of the boundary (not k1, k2); None is left out."""
     out: dict[str, float | str] = {}
     for key, name in PARAM_FIELDS.items():
         value = getattr(params, name)
+        if value is None:
+            continue
         out[key] = value if isinstance(value, str) else float(value)
     return out
 
 
 def params_from_wire(params: Mapping[str, float | str], *, k1: float, k2: float) -> DKBParams:
     """DKBParams from Boundary.params and the joystick's own k1, k2; ValueError naming the key."""
-    missing = [k for k in PARAM_FIELDS if k not in params]
+    missing = [k for k in PARAM_FIELDS if k not in params and k not in OPTIONAL_PARAMS]
     if missing:
         raise ValueError(f"params.{missing[0]}: missing")
     extra = sorted(k for k in params if k not in PARAM_FIELDS)
@@ -203,6 +210,8 @@ def params_from_wire(params: Mapping[str, float | str], *, k1: float, k2: float)
         raise ValueError(f"params.{extra[0]}: unexpected key")
     kwargs: dict[str, float | str] = {}
     for key, name in PARAM_FIELDS.items():
+        if key not in params:
+            continue  # optional: the field's default, None
         value = params[key]
         if key in _STR_PARAMS:
             if not isinstance(value, str) or value not in _STR_PARAMS[key]:

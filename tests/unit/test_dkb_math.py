@@ -10,6 +10,7 @@ import pytest
 from dkb_common import (
     DKBParams,
     RangeField,
+    admissible_velocity,
     bearing_angles,
     boundary,
     command_velocity,
@@ -164,7 +165,7 @@ def test_zero_input_in_free_space_is_zero(params: DKBParams) -> None:
 
 def test_zero_input_inside_dsf_paper_uses_bearing_zero() -> None:
     """Paper mode: with f = 0 the bearing is (0, 0), so inside d_sf ahead it backs away."""
-    v = command_velocity([0.0, 0.0, 0.0], ray(0.5), PAPER)
+    v = command_velocity([0.0, 0.0, 0.0], ray(0.5), with_(PAPER, unobserved="free"))
     assert np.allclose(v, [-0.1, 0.0, 0.0])
 
 
@@ -364,6 +365,12 @@ def test_paper_mode_oblique_clearance_tends_to_dsf_cos_angle(angle_deg: float) -
         ("unobserved_speed_m_s", -0.1),
         ("unobserved_speed_m_s", 0.9),
         ("minima_window_rad", 4.0),
+        ("unobserved_margin_rad", 0.0),
+        ("unobserved_margin_rad", 2.0),
+        ("unobserved_up_m_s", -0.1),
+        ("unobserved_up_m_s", 0.9),
+        ("unobserved_up_m_s", math.nan),
+        ("unobserved_up_m_s", "slow"),
         ("k1", "1"),
         ("d_sf", True),
     ],
@@ -381,3 +388,196 @@ def test_params_are_frozen_and_default_strict_blocked() -> None:
     assert p.unobserved == "blocked"
     with pytest.raises(AttributeError):
         p.k1 = 2.0  # type: ignore[misc]
+
+
+# -- unobserved parts: the blend, the vertical part, v_max override ----------------------------
+
+LASER_INC = math.radians(0.25)
+LASER_MIN = math.radians(-135.0)
+MARGIN = math.radians(10.0)
+C5 = math.radians(5.0)  # default coverage of a laser ray
+
+
+def laser(ranges: float | np.ndarray = math.inf) -> RangeField:
+    """The 270-degree Hokuyo (1081 rays) with every ray at `ranges`."""
+    r = np.broadcast_to(np.asarray(ranges, dtype=np.float64), (1081,)).copy()
+    return RangeField.from_planar_scan(r, angle_min=LASER_MIN, angle_increment=LASER_INC)
+
+
+def down_ranger(range_m: float) -> RangeField:
+    """A one-ray rangefinder pointing down (PITCH_270: sensor x along body -z)."""
+    rot = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+    return RangeField.from_planar_scan([range_m], angle_min=0.0, angle_increment=0.0,
+                                       rotation=rot, coverage_rad=math.radians(15.0))
+
+
+K01 = DKBParams(k1=0.1, k2=0.1, v_max=0.5, d_sf=0.6, d_th=1.0)
+
+
+@pytest.mark.parametrize("params", MODES, ids=lambda p: p.mode)
+def test_vertical_push_does_not_kill_the_forward_part(params: DKBParams) -> None:
+    """Planar scan in free space, nothing sees up: [3, 0, 3] N gives the forward 0.3 m/s only."""
+    v = command_velocity([3.0, 0.0, 3.0], laser(), with_(params, k1=0.1))
+    assert np.allclose(v, [0.3, 0.0, 0.0], atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("up", "push", "fld", "expected_z"),
+    [
+        (None, 3.0, laser(), 0.0),  # blocked: no climb where nothing sees up
+        (0.25, 3.0, laser(), 0.25),  # a capped climb without an upward sensor
+        (0.25, 1.0, laser(), 0.1),  # below the cap: unchanged
+        (0.25, -3.0, laser(), 0.0),  # the cap is for climbing only; descent stays blocked
+        (None, -3.0, RangeField.fuse([laser(), down_ranger(2.0)]), -0.3),  # floor 2 m below
+        (None, -3.0, RangeField.fuse([laser(), down_ranger(1.1)]), -0.25),  # b = 0.5 (1.1-0.6)
+        (None, -3.0, RangeField.fuse([laser(), down_ranger(0.6)]), 0.0),  # at d_sf: stop
+    ],
+)
+def test_vertical_part(up: float | None, push: float, fld: RangeField, expected_z: float) -> None:
+    """Up / down follow their own sensors, unobserved_up_m_s, and the floor's constraint."""
+    p = with_(K01, unobserved_up_m_s=up)
+    v = command_velocity([2.0, 0.0, push], fld, p)
+    assert v[2] == pytest.approx(expected_z, abs=1e-9)
+    assert v[0] == pytest.approx(0.2, abs=1e-9)  # the forward part passes whatever the vertical
+
+
+@pytest.mark.parametrize("fld", [RangeField.empty(), laser(math.nan)], ids=["empty", "all-invalid"])
+def test_no_valid_ray_allows_no_climb(fld: RangeField) -> None:
+    """A field without a single valid ray (the fail-safe one) gives zero, climb cap or not."""
+    p = with_(K01, unobserved_up_m_s=0.25)
+    assert np.array_equal(command_velocity([3.0, 1.0, 3.0], fld, p), [0.0, 0.0, 0.0])
+    assert np.array_equal(servo_reference([0.3, 0.0, 0.3], fld, p), [0.0, 0.0, 0.0])
+
+
+def edge_weight(inside_rad: float, margin_rad: float = MARGIN) -> float:
+    """The expected weight at `inside_rad` inside the observed edge of the laser's arc."""
+    return max(0.0, min(1.0, inside_rad / margin_rad))
+
+
+@pytest.mark.parametrize("policy", ["blocked", "capped", "free"])
+@pytest.mark.parametrize("inside_deg", [-5.0, 0.0, 2.5, 5.0, 7.5, 10.0, 30.0])
+def test_horizontal_blend_at_the_blind_edge(policy: str, inside_deg: float) -> None:
+    """At the laser's edge (135 + 5 deg coverage) the speed blends from the limit to the push."""
+    p = with_(K01, unobserved=policy)
+    edge = math.radians(135.0) + C5
+    az = edge - math.radians(inside_deg)
+    f = 4.0 * np.array([math.cos(az), math.sin(az), 0.0])  # 0.4 m/s
+    v = command_velocity(f, laser(), p)
+    w = edge_weight(math.radians(inside_deg))
+    limit = p.unobserved_limit_m_s
+    expected = 0.4 * (w + (1 - w) * min(1.0, limit / 0.4))
+    assert np.linalg.norm(v) == pytest.approx(expected, abs=1e-9)
+    assert np.allclose(np.cross(v, f), 0.0, atol=1e-12)  # only slowed, never turned
+
+
+@pytest.mark.parametrize(
+    ("beam_deg", "off_deg", "speed"),
+    [(15.0, 0.0, 0.3), (15.0, 7.5, 0.225), (4.0, 0.0, 0.3), (4.0, 2.0, 0.15), (4.0, 4.5, 0.0)],
+)
+def test_narrow_beam_passes_at_its_centre(beam_deg: float, off_deg: float, speed: float) -> None:
+    """A rear beam passes in full at its centre; its margin is min(margin, half its width)."""
+    sonar = RangeField.from_planar_scan([3.0], angle_min=math.pi, angle_increment=0.0,
+                                        coverage_rad=math.radians(beam_deg))
+    f = RangeField.fuse([laser(), sonar])
+    az = math.pi - math.radians(off_deg)
+    v = command_velocity([3 * math.cos(az), 3 * math.sin(az), 0.0], f, K01)
+    assert np.linalg.norm(v) == pytest.approx(speed, abs=1e-9)
+
+
+def _yaw_roll(yaw_deg: float, roll_deg: float) -> np.ndarray:
+    y, r = math.radians(yaw_deg), math.radians(roll_deg)
+    rz = np.array([[math.cos(y), -math.sin(y), 0.0], [math.sin(y), math.cos(y), 0.0], [0, 0, 1]])
+    c, s = math.cos(r), math.sin(r)
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    return rz @ rx
+
+
+def _blind_laser(rotation: np.ndarray | None = None) -> RangeField:
+    r = np.full(1081, 3.0)
+    r[300:420] = np.nan  # a blind run inside the laser's sector
+    return RangeField.from_planar_scan(r, angle_min=LASER_MIN, angle_increment=LASER_INC,
+                                       rotation=rotation)
+
+
+def _grid() -> RangeField:
+    r = np.full((16, 180), 2.0)
+    r[:, 40:70] = np.nan  # a blind run of columns
+    r[7:9, 100:110] = np.nan  # blind only near the horizon
+    return RangeField.from_grid(r, azimuth_min=-math.pi, azimuth_increment=math.radians(2.0),
+                                elevation_min=math.radians(-15.0),
+                                elevation_increment=math.radians(2.0), rotation=_yaw_roll(30, 0))
+
+
+SONAR = RangeField.from_planar_scan([3.0], angle_min=math.pi, angle_increment=0.0,
+                                    coverage_rad=math.radians(15.0))
+
+
+@pytest.mark.parametrize(
+    "fld",
+    [
+        RangeField.fuse([_blind_laser(), SONAR]),
+        _blind_laser(_yaw_roll(70.0, 0.0)),  # turned
+        _blind_laser(_yaw_roll(-20.0, 180.0)),  # upside down
+        _blind_laser(_yaw_roll(0.0, 60.0)),  # tilted: sampled
+        _grid(),
+        RangeField(np.array([[0.0, 1.0, 0.0], [math.cos(0.05), 0.0, math.sin(0.05)]]),
+                   np.array([1.0, 2.0])),  # loose rays, one slightly above the horizon
+    ],
+    ids=["laser+sonar", "yawed", "upside-down", "tilted", "grid", "rays"],
+)
+def test_coverage_weight_agrees_with_observes(fld: RangeField) -> None:
+    """The prepared arcs give w > 0 exactly where observes() holds, but within 0.15 deg of an
+    edge (the sampled tilted sensor) or rounding."""
+    cov = fld.coverage()
+    tol = math.radians(0.15)
+    for az in np.radians(np.arange(-180.0, 180.0, 0.1)):
+        seen = fld.observes((math.cos(az), math.sin(az), 0.0))
+        w = cov.weight(float(az), MARGIN)
+        if seen != (w > 0.0):
+            near = [fld.observes((math.cos(az + d), math.sin(az + d), 0.0)) for d in (-tol, tol)]
+            assert near[0] != near[1], math.degrees(az)
+
+
+def test_coverage_all_round_and_vertical() -> None:
+    """A full circle of rays is all round (w = 1 everywhere); a down ranger observes -z only."""
+    f = RangeField.from_planar_scan(np.full(360, 3.0), angle_min=0.0,
+                                    angle_increment=math.radians(1.0))
+    assert f.coverage().all_round and f.coverage().weight(2.0, MARGIN) == 1.0
+    d = down_ranger(1.0).coverage()
+    assert d.down and not d.up and d.arc_lo == ()
+
+
+@pytest.mark.parametrize("params", MODES, ids=lambda p: p.mode)
+def test_v_max_override_shrinks_the_boundary(params: DKBParams) -> None:
+    """v_max_m_s scales the ball and every bound: head-on 1.55 m from a wall, half v_max."""
+    f = ray(0.8 + 0.75)  # b = 0.25 at v_max 0.5
+    p = with_(params, unobserved="free")
+    v = command_velocity([0.4, 0.0, 0.0], f, p, v_max_m_s=0.25)
+    assert np.allclose(v, [0.125, 0.0, 0.0])
+    assert np.allclose(servo_reference([0.4, 0.0, 0.0], f, p, v_max_m_s=0.25), [0.125, 0, 0])
+    assert np.allclose(command_velocity([0.4, 0.0, 0.0], f, p, v_max_m_s=0.0), 0.0)
+    assert np.allclose(command_velocity([0.0, 0.4, 0.0], f, p, v_max_m_s=0.1), [0.0, 0.1, 0.0])
+
+
+@pytest.mark.parametrize("bad", [-0.1, 0.6, math.nan, math.inf, "0.2", True])
+def test_v_max_override_rejects_bad_values(bad: object) -> None:
+    """A v_max_m_s outside [0, v_max] or not a number raises naming it."""
+    with pytest.raises(ValueError, match="v_max_m_s"):
+        command_velocity([0.4, 0.0, 0.0], ray(2.0), STRICT, v_max_m_s=bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="v_max_m_s"):
+        admissible_velocity([0.4, 0.0, 0.0], ray(2.0), STRICT, v_max_m_s=bad)  # type: ignore[arg-type]
+
+
+def test_admissible_velocity_is_the_strict_rule_at_k1_1() -> None:
+    """admissible_velocity projects a velocity (k1 = 1) in strict mode whatever params.mode."""
+    f = planar_scan([wall(30.0, 1.2)])
+    p = with_(STRICT, k1=0.1, unobserved="free")
+    v = np.array([0.4, 0.0, 0.0])
+    strict = admissible_velocity(v, f, p)
+    assert np.allclose(strict, command_velocity(v / 0.1, f, p))
+    assert np.allclose(admissible_velocity(v, f, with_(p, mode="paper")), strict)
+    n = np.array([math.cos(math.radians(30.0)), math.sin(math.radians(30.0)), 0.0])
+    assert float(strict @ n) <= 0.5 * (1.2 - 0.8) / 1.5 + 1e-9  # inequality (11)
+    assert np.linalg.norm(strict) <= np.linalg.norm(v) + 1e-12
+    with pytest.raises(ValueError, match=r"^v:"):
+        admissible_velocity([math.nan, 0.0, 0.0], f, p)

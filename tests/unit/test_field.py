@@ -176,3 +176,19 @@ def test_laser_above_the_centre_gives_horizontal_constraints() -> None:
                                          offset=[0.05, 0.0, 0.1], as_columns=False)
     tilted = points.constraints(v_max=0.5, d_sf=0.6, d_th=1.0, window_rad=math.radians(10.0))
     assert tilted.normals[0][2] == pytest.approx(0.1 / math.hypot(1.05, 0.1))
+
+
+@pytest.mark.parametrize("wrap", [False, True])
+@pytest.mark.parametrize("w", [1, 5, 8, 9, 30, 70])
+def test_sliding_min_across_rows_matches_naive(wrap: bool, w: int) -> None:
+    """Along axis 0 (shifted copies for short windows, doubling otherwise) and wider than the
+    array, the sliding minimum equals the obvious one."""
+    rng = np.random.default_rng(w)
+    a = rng.random((40, 7))
+    got = sliding_min(a, w, axis=0, wrap=wrap)
+    for i in range(40):
+        idx = np.arange(i - w, i + w + 1)
+        idx = idx % 40 if wrap else idx[(idx >= 0) & (idx < 40)]
+        assert np.array_equal(got[i], a[idx].min(axis=0))
+    flat = sliding_min(a.T, w, wrap=wrap)
+    assert np.array_equal(flat, got.T)

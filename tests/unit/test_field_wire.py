@@ -308,6 +308,25 @@ def test_params_round_trip_and_errors() -> None:
         params_from_wire({**wire, "d_sf_m": -1.0}, k1=1, k2=1)
 
 
+def test_params_unobserved_keys_on_the_wire() -> None:
+    """unobserved_margin_rad always travels; unobserved_up_m_s only when set (absent: None)."""
+    base = DKBParams(k1=1.0, k2=1.0, v_max=0.5, d_sf=0.6, d_th=1.0)
+    wire = params_to_wire(base)
+    assert wire["unobserved_margin_rad"] == pytest.approx(math.radians(10.0))
+    assert "unobserved_up_m_s" not in wire
+    assert params_from_wire(wire, k1=1.0, k2=1.0).unobserved_up_m_s is None
+    capped = DKBParams(k1=1.0, k2=1.0, v_max=0.5, d_sf=0.6, d_th=1.0,
+                       unobserved_margin_rad=0.2, unobserved_up_m_s=0.25)
+    wire = params_to_wire(capped)
+    assert wire["unobserved_up_m_s"] == 0.25 and wire["unobserved_margin_rad"] == 0.2
+    assert params_from_wire(wire, k1=1.0, k2=1.0) == capped
+    with pytest.raises(ValueError, match=r"params: DKBParams\.unobserved_up_m_s"):
+        params_from_wire({**wire, "unobserved_up_m_s": 0.9}, k1=1, k2=1)
+    with pytest.raises(ValueError, match=r"params\.unobserved_margin_rad: missing"):
+        params_from_wire({k: v for k, v in wire.items() if k != "unobserved_margin_rad"},
+                         k1=1, k2=1)
+
+
 def test_motion_compensation_translation() -> None:
     """Flying at v for T moves a wall ahead closer by v T."""
     rot, off = motion_compensation((0.5, 0.0, 0.0), 0.0, 0.1)
