@@ -3,7 +3,9 @@
 Every pilot returns a desired force (N) in the vehicle's body frame FLU (x forward, y left,
 z up), the joystick's axes. The pilot sees the true vehicle pose and velocity (world frame NWU,
 yaw psi ccw about +z) and the joystick. Pilots that aim for a speed take the admittance gain
-k1 of eq. 2 (v_ref = k1 f_user) and push with f = v_wanted / k1.
+k1 of eq. 2 (v_ref = k1 f_user) and push with f = v_wanted / k1. A person's push is never
+quite level: the watching pilots tilt theirs by a few degrees, slowly and reproducibly
+(`HandTilt`, seeded), and hold their altitude by a gentle vertical correction.
 """
 
 from __future__ import annotations
@@ -61,6 +63,66 @@ class Pilot(Protocol):
     def force(self, t_s: float, obs: PilotObservation) -> FloatArray: ...
 
 
+def _check_tilt(tilt_deg: float) -> None:
+    if not (math.isfinite(tilt_deg) and 0.0 <= tilt_deg <= 30.0):
+        raise ValueError(f"tilt_deg must be in [0, 30], got {tilt_deg!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class HandTilt:
+    """A slowly varying tilt of the push out of the horizontal plane, as a person's hand.
+
+    The elevation is amplitude_deg x (0.6 + 0.25 sin(2 pi t / T1 + p1) + 0.15 sin(2 pi t / T2
+    + p2)), so between 0.2 and 1 times the amplitude and of one sign; the sign, the periods
+    T1, T2 (4-12 s) and the phases come from `seed`. The force turns in the vertical plane of
+    its horizontal part: its horizontal direction and its magnitude are kept.
+    """
+
+    amplitude_deg: float = 3.0
+    seed: int = 0
+    _sign: float = field(init=False, repr=False, compare=False)
+    _periods_s: tuple[float, float] = field(init=False, repr=False, compare=False)
+    _phases_rad: tuple[float, float] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        _check_tilt(self.amplitude_deg)
+        rng = np.random.default_rng(self.seed)
+        object.__setattr__(self, "_sign", 1.0 if rng.random() < 0.5 else -1.0)
+        t1, t2 = (float(v) for v in rng.uniform(4.0, 12.0, 2))
+        p1, p2 = (float(v) for v in rng.uniform(0.0, 2.0 * math.pi, 2))
+        object.__setattr__(self, "_periods_s", (t1, t2))
+        object.__setattr__(self, "_phases_rad", (p1, p2))
+
+    def elevation_rad(self, t_s: float) -> float:
+        """The tilt at pilot time t_s (positive: the push points up)."""
+        (t1, t2), (p1, p2) = self._periods_s, self._phases_rad
+        w = (0.6 + 0.25 * math.sin(2.0 * math.pi * t_s / t1 + p1)
+             + 0.15 * math.sin(2.0 * math.pi * t_s / t2 + p2))
+        return self._sign * math.radians(self.amplitude_deg) * w
+
+    def apply(self, force_n: FloatArray, t_s: float) -> FloatArray:
+        """The force tilted by elevation_rad(t_s); a force without horizontal part is kept."""
+        h = math.hypot(float(force_n[0]), float(force_n[1]))
+        if h == 0.0 or self.amplitude_deg == 0.0:
+            return np.asarray(force_n, dtype=np.float64).copy()
+        e = self.elevation_rad(t_s)
+        c, s = math.cos(e), math.sin(e)
+        h_new = h * c - float(force_n[2]) * s
+        return np.array([force_n[0] * h_new / h, force_n[1] * h_new / h,
+                         h * s + float(force_n[2]) * c])
+
+
+def _climb(gain_1_s: float, max_m_s: float, z_target_m: float, z_m: float) -> float:
+    """A person's altitude correction (m/s): proportional, at most max_m_s either way."""
+    return min(max(gain_1_s * (z_target_m - z_m), -max_m_s), max_m_s)
+
+
+def _check_altitude_hold(gain_1_s: float, max_climb_m_s: float) -> None:
+    for name, v in (("altitude_gain_1_s", gain_1_s), ("max_climb_m_s", max_climb_m_s)):
+        if not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
+
+
 def _check_k1(k1: float) -> None:
     if not (math.isfinite(k1) and k1 > 0):
         raise ValueError(f"k1_m_s_per_n must be finite and > 0, got {k1!r}")
@@ -78,14 +140,17 @@ class ConstantPush:
     force_n: tuple[float, float, float]
     start_s: float = 0.0
     stop_s: float = math.inf
+    tilt_deg: float = 0.0  # hand tilt amplitude (HandTilt); 0: the paper's exact push
+    tilt_seed: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "force_n", tuple(float(v) for v in _vec3(self.force_n, "force_n")))
         _check_window(self.start_s, self.stop_s)
+        _check_tilt(self.tilt_deg)
 
     @classmethod
     def for_speed(
-        cls, velocity_body_m_s: Sequence[float], k1_m_s_per_n: float, **kw: float
+        cls, velocity_body_m_s: Sequence[float], k1_m_s_per_n: float, **kw: Any
     ) -> ConstantPush:
         """The push whose set point k1 f equals velocity_body_m_s (eq. 2)."""
         _check_k1(k1_m_s_per_n)
@@ -94,7 +159,7 @@ class ConstantPush:
 
     def force(self, t_s: float, obs: PilotObservation) -> FloatArray:
         if self.start_s <= t_s < self.stop_s:
-            return np.array(self.force_n)
+            return _tilted(np.array(self.force_n), t_s, self.tilt_deg, self.tilt_seed)
         return np.zeros(3)
 
 
@@ -106,8 +171,11 @@ class ObliquePush:
     force_magnitude_n: float = 4.0
     start_s: float = 0.0
     stop_s: float = math.inf
+    tilt_deg: float = 0.0  # hand tilt amplitude (HandTilt); 0: a level push
+    tilt_seed: int = 0
 
     def __post_init__(self) -> None:
+        _check_tilt(self.tilt_deg)
         if not math.isfinite(self.angle_deg):
             raise ValueError(f"angle_deg must be finite, got {self.angle_deg!r}")
         if not (math.isfinite(self.force_magnitude_n) and self.force_magnitude_n >= 0):
@@ -117,7 +185,7 @@ class ObliquePush:
 
     @classmethod
     def for_speed(
-        cls, angle_deg: float, speed_m_s: float, k1_m_s_per_n: float, **kw: float
+        cls, angle_deg: float, speed_m_s: float, k1_m_s_per_n: float, **kw: Any
     ) -> ObliquePush:
         """The oblique push whose set point k1 f has magnitude speed_m_s (eq. 2)."""
         _check_k1(k1_m_s_per_n)
@@ -127,7 +195,13 @@ class ObliquePush:
         if not self.start_s <= t_s < self.stop_s:
             return np.zeros(3)
         a = math.radians(self.angle_deg)
-        return self.force_magnitude_n * np.array([math.cos(a), math.sin(a), 0.0])
+        f = self.force_magnitude_n * np.array([math.cos(a), math.sin(a), 0.0])
+        return _tilted(f, t_s, self.tilt_deg, self.tilt_seed)
+
+
+def _tilted(force_n: FloatArray, t_s: float, tilt_deg: float, seed: int) -> FloatArray:
+    return force_n if tilt_deg == 0.0 else HandTilt(amplitude_deg=tilt_deg, seed=seed).apply(
+        force_n, t_s)
 
 
 def _envelope(t_s: float, start_s: float, end_s: float, ramp_s: float) -> float:
@@ -145,6 +219,8 @@ class WallAttemptsConfig:
     """Scenario A: hover, then per attempt push at the wall, release, back off home, settle.
 
     Attempt i pushes along wall_dir_world rotated by angles_deg[i] about +z (0 = head on).
+    While pushing the pilot holds the home altitude (gain, at most max_climb_m_s); every push
+    is tilted by the hand (tilt_deg, seeded by tilt_seed).
     """
 
     k1_m_s_per_n: float = 0.1
@@ -160,9 +236,15 @@ class WallAttemptsConfig:
     angles_deg: tuple[float, ...] = (0.0, 0.0, 20.0, -25.0, 0.0, 35.0)
     wall_dir_world: tuple[float, float, float] = (1.0, 0.0, 0.0)
     home_m: tuple[float, float, float] | None = None
+    tilt_deg: float = 3.0
+    tilt_seed: int = 0
+    altitude_gain_1_s: float = 1.0
+    max_climb_m_s: float = 0.15
 
     def __post_init__(self) -> None:
         _check_k1(self.k1_m_s_per_n)
+        _check_tilt(self.tilt_deg)
+        _check_altitude_hold(self.altitude_gain_1_s, self.max_climb_m_s)
         for name in ("push_speed_m_s", "back_speed_m_s", "home_gain_1_s", "hover_s", "push_s",
                      "release_s", "back_s", "settle_s", "ramp_s"):
             v = getattr(self, name)
@@ -192,6 +274,7 @@ class WallAttempts:
     def __init__(self, cfg: WallAttemptsConfig) -> None:
         self.cfg = cfg
         self._home: FloatArray | None = None if cfg.home_m is None else np.array(cfg.home_m)
+        self.tilt = HandTilt(amplitude_deg=cfg.tilt_deg, seed=cfg.tilt_seed)
 
     def phase(self, t_s: float) -> tuple[str, int]:
         """('hover'|'push'|'release'|'back'|'settle'|'done', attempt index) at t_s."""
@@ -218,7 +301,10 @@ class WallAttempts:
             d = np.array(c.wall_dir_world) / np.linalg.norm(c.wall_dir_world)
             d = np.array([math.cos(a) * d[0] - math.sin(a) * d[1],
                           math.sin(a) * d[0] + math.cos(a) * d[1], d[2]])
-            v_world = c.push_speed_m_s * d * _envelope(t_s, t0, t0 + c.push_s, c.ramp_s)
+            v_world = c.push_speed_m_s * d
+            v_world[2] += _climb(c.altitude_gain_1_s, c.max_climb_m_s, float(self._home[2]),
+                                 float(obs.position_world_m[2]))
+            v_world = v_world * _envelope(t_s, t0, t0 + c.push_s, c.ramp_s)
         elif name == "back":
             tb = t0 + c.push_s + c.release_s
             err = self._home - obs.position_world_m
@@ -229,14 +315,17 @@ class WallAttempts:
             v_world = v_world * _envelope(t_s, tb, tb + c.back_s, c.ramp_s)
         else:
             return np.zeros(3)
-        return world_to_body(v_world, obs.yaw_rad) / c.k1_m_s_per_n
+        return self.tilt.apply(world_to_body(v_world, obs.yaw_rad) / c.k1_m_s_per_n, t_s)
 
 
 @dataclass(frozen=True, kw_only=True)
 class WaypointCourseConfig:
     """Scenario B pilot: pursue each waypoint at cruise speed, slowing for the last one.
 
-    The commanded force passes a first-order low-pass (reaction_tau_s), the pilot's lag.
+    Horizontally the pilot heads for the waypoint; vertically it holds a target altitude that
+    runs from the previous waypoint's height to this one's along the leg (gain
+    altitude_gain_1_s, at most max_climb_m_s). The commanded force passes a first-order
+    low-pass (reaction_tau_s), the pilot's lag, and is tilted by the hand (tilt_deg, seeded).
     """
 
     k1_m_s_per_n: float = 0.1
@@ -245,9 +334,15 @@ class WaypointCourseConfig:
     reaction_tau_s: float = 0.3
     max_force_n: float = 10.0
     default_tolerance_m: float = 0.25
+    tilt_deg: float = 3.0
+    tilt_seed: int = 0
+    altitude_gain_1_s: float = 1.0
+    max_climb_m_s: float = 0.15
 
     def __post_init__(self) -> None:
         _check_k1(self.k1_m_s_per_n)
+        _check_tilt(self.tilt_deg)
+        _check_altitude_hold(self.altitude_gain_1_s, self.max_climb_m_s)
         for name in ("cruise_speed_m_s", "approach_gain_1_s", "max_force_n",
                      "default_tolerance_m"):
             v = getattr(self, name)
@@ -281,6 +376,8 @@ class WaypointCourse:
         self.reached_t_s: list[float] = []
         self._filtered = np.zeros(3)
         self._last_t_s: float | None = None
+        self._origin_m: FloatArray | None = None  # where the course began: the first leg's start
+        self.tilt = HandTilt(amplitude_deg=cfg.tilt_deg, seed=cfg.tilt_seed)
 
     @classmethod
     def from_world(cls, cfg: WaypointCourseConfig, world: World) -> WaypointCourse:
@@ -296,16 +393,35 @@ class WaypointCourse:
     def completion_time_s(self) -> float | None:
         return self.reached_t_s[-1] if self.completed else None
 
+    def target_altitude_m(self, p: FloatArray) -> float:
+        """The altitude the pilot holds at p: along the leg from the previous waypoint."""
+        wp = self.waypoints_m[self.index]
+        prev = self.waypoints_m[self.index - 1] if self.index > 0 else self._origin_m
+        if prev is None:
+            return float(wp[2])
+        leg_m = float(np.hypot(*(wp[:2] - prev[:2])))
+        if leg_m == 0.0:
+            return float(wp[2])
+        progress = min(max(1.0 - float(np.hypot(*(wp[:2] - p[:2]))) / leg_m, 0.0), 1.0)
+        return float(prev[2] + (wp[2] - prev[2]) * progress)
+
     def _wanted_vel_world(self, t_s: float, p: FloatArray) -> FloatArray:
         c = self.cfg
+        if self._origin_m is None:
+            self._origin_m = p.copy()
         while not self.completed:
-            err = self.waypoints_m[self.index] - p
-            dist = float(np.linalg.norm(err))
-            if dist > self.tolerances_m[self.index]:
+            wp, tol = self.waypoints_m[self.index], self.tolerances_m[self.index]
+            if float(np.linalg.norm(wp - p)) > tol:
+                h_err = wp[:2] - p[:2]
+                h_dist = float(np.hypot(h_err[0], h_err[1]))
                 last = self.index == len(self.waypoints_m) - 1
-                speed = min(c.cruise_speed_m_s, c.approach_gain_1_s * dist) if last else (
-                    c.cruise_speed_m_s)
-                return np.asarray(err * (speed / dist), dtype=np.float64)
+                speed = c.cruise_speed_m_s
+                if last or h_dist <= tol:  # slow in; also when only the altitude is off
+                    speed = min(speed, c.approach_gain_1_s * h_dist)
+                v_h = h_err * (speed / h_dist) if h_dist > 0.0 else np.zeros(2)
+                v_z = _climb(c.altitude_gain_1_s, c.max_climb_m_s, self.target_altitude_m(p),
+                             float(p[2]))
+                return np.array([v_h[0], v_h[1], v_z])
             self.reached_t_s.append(t_s)
             self.index += 1
         return np.zeros(3)
@@ -323,7 +439,7 @@ class WaypointCourse:
             target *= c.max_force_n / mag
         alpha = 1.0 if c.reaction_tau_s == 0 else 1.0 - math.exp(-dt / c.reaction_tau_s)
         self._filtered = self._filtered + alpha * (target - self._filtered)
-        return self._filtered.copy()
+        return self.tilt.apply(self._filtered, t_s)
 
 
 def _make_constant(params: Mapping[str, Any], world: World | None) -> Pilot:

@@ -1,9 +1,11 @@
-"""World geometry for simulation: boxes, vertical cylinders, fast ray casting, clearances.
+"""World geometry for simulation: boxes, vertical cylinders, a floor and a ceiling, fast ray
+casting, clearances.
 
 Frames and units: world frame NWU (x north, y west, z up), metres. Obstacles are closed
 solids: a ray that starts inside or on an obstacle has range 0, a ray running exactly along a
-face counts as a hit, and the clearance of a point inside an obstacle is 0. The file format is
-described in docs/worlds.md.
+face counts as a hit, and the clearance of a point inside an obstacle is 0. The floor and the
+ceiling are unbounded horizontal planes, solid below the floor and above the ceiling. The file
+format is described in docs/worlds.md.
 """
 
 from __future__ import annotations
@@ -124,6 +126,8 @@ class World:
     start_yaw_rad: float = 0.0
     waypoints: tuple[Waypoint, ...] = ()
     scenario: Mapping[str, ScenarioValue] = field(default_factory=dict)
+    floor_z_m: float | None = None  # solid below this height; None: no floor
+    ceiling_z_m: float | None = None  # solid above this height; None: no ceiling
     _lo: FloatArray = field(init=False, repr=False, compare=False)
     _hi: FloatArray = field(init=False, repr=False, compare=False)
     _cyl: FloatArray = field(init=False, repr=False, compare=False)
@@ -138,6 +142,14 @@ class World:
         object.__setattr__(self, "start_position_m", _vec3(self.start_position_m, "start"))
         if not math.isfinite(self.start_yaw_rad):
             raise ValueError("start_yaw_rad must be finite")
+        for name in ("floor_z_m", "ceiling_z_m"):
+            z = getattr(self, name)
+            if z is not None and not math.isfinite(z):
+                raise ValueError(f"{name} must be finite or None, got {z!r}")
+        if (self.floor_z_m is not None and self.ceiling_z_m is not None
+                and not self.floor_z_m < self.ceiling_z_m):
+            raise ValueError(f"floor_z_m must be < ceiling_z_m, got {self.floor_z_m} and "
+                             f"{self.ceiling_z_m}")
         object.__setattr__(self, "boxes", tuple(self.boxes))
         object.__setattr__(self, "cylinders", tuple(self.cylinders))
         object.__setattr__(self, "waypoints", tuple(self.waypoints))
@@ -190,8 +202,24 @@ class World:
         ot = o if o.ndim == 1 else np.ascontiguousarray(o.T)
         for row in self._cyl:
             np.minimum(ranges, _ray_cylinder(ot, dt, row), out=ranges)
+        if self.floor_z_m is not None or self.ceiling_z_m is not None:
+            np.minimum(ranges, self._ray_planes(ot[2], dt[2]), out=ranges)
         ranges[ranges > max_range_m] = np.inf
         return ranges
+
+    def _ray_planes(self, oz: FloatArray | float, dz: FloatArray) -> FloatArray:
+        """Distance along unit rays (vertical parts dz) from heights oz to the floor or ceiling."""
+        out = np.full(dz.shape, np.inf)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            if self.floor_z_m is not None:
+                gap = np.asarray(oz, dtype=np.float64) - self.floor_z_m  # > 0 above the floor
+                t = np.where(gap <= 0.0, 0.0, np.where(dz < 0.0, gap / -dz, np.inf))
+                np.minimum(out, t, out=out)
+            if self.ceiling_z_m is not None:
+                gap = self.ceiling_z_m - np.asarray(oz, dtype=np.float64)
+                t = np.where(gap <= 0.0, 0.0, np.where(dz > 0.0, gap / dz, np.inf))
+                np.minimum(out, t, out=out)
+        return out
 
     def _raycast_boxes_one_origin(
         self, o: FloatArray, dt: FloatArray, max_range_m: float
@@ -225,6 +253,10 @@ class World:
             dr = np.maximum(np.hypot(p[:, 0] - cx, p[:, 1] - cy) - r, 0.0)
             dz = np.maximum(np.maximum(z0 - p[:, 2], p[:, 2] - z1), 0.0)
             np.minimum(best, np.hypot(dr, dz), out=best)
+        if self.floor_z_m is not None:
+            np.minimum(best, np.maximum(p[:, 2] - self.floor_z_m, 0.0), out=best)
+        if self.ceiling_z_m is not None:
+            np.minimum(best, np.maximum(self.ceiling_z_m - p[:, 2], 0.0), out=best)
         return best
 
     def clearance(self, point: ArrayLike) -> float:
@@ -243,6 +275,10 @@ class World:
             rho = float(np.hypot(v[0], v[1]))
             xy = p[:2] if rho <= r else np.array([cx, cy]) + v * (r / rho)
             candidates.append(np.array([xy[0], xy[1], min(max(p[2], z0), z1)]))
+        if self.floor_z_m is not None:
+            candidates.append(np.array([p[0], p[1], min(p[2], self.floor_z_m)]))
+        if self.ceiling_z_m is not None:
+            candidates.append(np.array([p[0], p[1], max(p[2], self.ceiling_z_m)]))
         if not candidates:
             raise ValueError(f"world {self.name!r} has no obstacles")
         pts = np.array(candidates)
@@ -387,7 +423,8 @@ def room_walls(
 # ---------------------------------------------------------------------- file format
 
 _TOP_KEYS = {"world", "box", "cylinder", "start", "waypoint", "scenario"}
-_WORLD_KEYS = {"name", "description", "bounds_min_m", "bounds_max_m", "walls", "wall_thickness_m"}
+_WORLD_KEYS = {"name", "description", "bounds_min_m", "bounds_max_m", "walls", "wall_thickness_m",
+               "floor", "ceiling"}
 _BOX_KEYS = {"name", "min_m", "max_m"}
 _CYL_KEYS = {"name", "center_xy_m", "radius_m", "z_min_m", "z_max_m"}
 _START_KEYS = {"position_m", "yaw_deg"}
@@ -451,6 +488,15 @@ def world_from_dict(doc: Mapping[str, Any], source: str = "<dict>") -> World:
         walls_opt = w.get("walls", "none")
         thickness = _number(w.get("wall_thickness_m", 0.1), "wall_thickness_m")
         walls = room_walls(b_lo, b_hi, thickness_m=thickness, which=walls_opt)
+        planes: dict[str, bool] = {}
+        for key in ("floor", "ceiling"):
+            on = w.get(key, False)
+            if not isinstance(on, bool):
+                raise ValueError(f"{key} must be true or false, got {on!r}")
+            planes[key] = on
+        if walls_opt == "all" and (planes["floor"] or planes["ceiling"]):
+            raise ValueError('walls = "all" already has a floor and a ceiling: drop floor and '
+                             'ceiling, or use walls = "sides"')
     except ValueError as exc:
         raise fail("[world]", exc) from exc
 
@@ -532,6 +578,8 @@ def world_from_dict(doc: Mapping[str, Any], source: str = "<dict>") -> World:
         start_yaw_rad=yaw_rad,
         waypoints=tuple(waypoints),
         scenario=scenario,
+        floor_z_m=b_lo[2] if planes["floor"] else None,
+        ceiling_z_m=b_hi[2] if planes["ceiling"] else None,
     )
     for label, point in [("[start]", start)] + [
         (f"waypoint[{i}]", wp.position_m) for i, wp in enumerate(waypoints)

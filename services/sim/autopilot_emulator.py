@@ -44,13 +44,18 @@ from services.drivers.mavlink_link import MavlinkPort, load_mavutil
 
 log = logging.getLogger(__name__)
 
-RangeProvider = Callable[[TrueState], float | None]
+# the range (m) one rangefinder reads from the true state; None: no reading this cycle
+RangeProvider = Callable[["DistanceSensorConfig", TrueState], float | None]
 StepHook = Callable[[int, TrueState], None]
 
 
 @dataclass(frozen=True, kw_only=True)
 class DistanceSensorConfig:
-    """One rangefinder reported as DISTANCE_SENSOR (defaults: the backward ultrasonic)."""
+    """One rangefinder reported as DISTANCE_SENSOR (defaults: the backward ultrasonic).
+
+    `sensor_type` is MAV_DISTANCE_SENSOR (0 laser, 1 ultrasound); `orientation` is
+    MAV_SENSOR_ORIENTATION (4 backwards, 25 PITCH_270 downwards, 24 PITCH_90 upwards).
+    """
 
     sensor_id: int = 0
     orientation: int = MAV_SENSOR_ROTATION_YAW_180
@@ -81,7 +86,8 @@ class EmulatorConfig:
 
     autopilot: AutopilotParams = field(default_factory=AutopilotParams)
     vehicle: VehicleModelParams = field(default_factory=VehicleModelParams)
-    distance_sensor: DistanceSensorConfig | None = field(default_factory=DistanceSensorConfig)
+    # each sends DISTANCE_SENSOR at its own rate; () sends none
+    distance_sensors: tuple[DistanceSensorConfig, ...] = (DistanceSensorConfig(),)
     system_id: int = 1
     component_id: int = 1
     host: str = "127.0.0.1"
@@ -103,6 +109,9 @@ class EmulatorConfig:
             raise ValueError(f"component_id: must be 0..255, got {self.component_id!r}")
         if not 0 <= self.port <= 65535:
             raise ValueError(f"port: must be 0..65535, got {self.port!r}")
+        ids = [ds.sensor_id for ds in self.distance_sensors]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"distance_sensors: sensor_id used twice in {ids}")
         # validates the pose (ValueError names the field)
         TrueState(position_m=self.initial_position_m, yaw_rad=self.initial_yaw_rad)
 
@@ -255,9 +264,10 @@ class AutopilotEmulator(MavlinkPort):
         cfg = self.config
         tel_ns = round(1e9 / cfg.telemetry_rate_hz)
         hb_ns = round(1e9 / cfg.heartbeat_rate_hz)
-        ds = cfg.distance_sensor
-        ds_ns = round(1e9 / ds.rate_hz) if ds is not None else 0
-        next_tel = next_hb = next_ds = self._clock.now_ns()
+        sensors = cfg.distance_sensors
+        ds_ns = [round(1e9 / ds.rate_hz) for ds in sensors]
+        next_tel = next_hb = self._clock.now_ns()
+        next_ds = [next_tel] * len(sensors)
         while not self.stopping.is_set():
             now = self._clock.now_ns()
             with self._lock:
@@ -275,9 +285,10 @@ class AutopilotEmulator(MavlinkPort):
                 if now >= next_tel:
                     next_tel = max(next_tel + tel_ns, now)
                     self._send_telemetry(now, state)
-                if ds is not None and now >= next_ds:
-                    next_ds = max(next_ds + ds_ns, now)
-                    self._send_distance(now, state, ds)
+                for k, ds in enumerate(sensors):
+                    if now >= next_ds[k]:
+                        next_ds[k] = max(next_ds[k] + ds_ns[k], now)
+                        self._send_distance(now, state, ds)
             except OSError as e:
                 if self.stopping.is_set():
                     return  # the port was closed under the send
@@ -309,7 +320,7 @@ class AutopilotEmulator(MavlinkPort):
     def _send_distance(self, now_ns: int, s: TrueState, ds: DistanceSensorConfig) -> None:
         if self._range_provider is None:
             return
-        d_m = self._range_provider(s)
+        d_m = self._range_provider(ds, s)
         if d_m is None or math.isnan(d_m):
             return  # no reading this cycle
         max_cm = round(ds.max_distance_m * 100)

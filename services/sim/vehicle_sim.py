@@ -1,7 +1,8 @@
 """`vehicle_sim`: the flight controller stand-in as a `dkb run` service.
 
 An AutopilotEmulator (MAVLink on udpin 127.0.0.1:PORT, physics dkb_common/sim/vehicle_model.py)
-flies in a world (dkb_common/sim/world.py); its backward ultrasonic sensor ray casts the world
+flies in a world (dkb_common/sim/world.py); its backward ultrasonic sensor and its laser
+rangefinders (by default one looking down at the floor, an altitude lidar) ray cast the world
 from the true pose; the ground truth is published as SimTruth on `sim/truth`.
 """
 
@@ -9,14 +10,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from dkb_common.config import ServiceConfig
 from dkb_common.core.frames import Vec3, body_to_world
+from dkb_common.core.rangefinder import sonar_geometry
 from dkb_common.protocols.mavlink import (
     MAV_DISTANCE_SENSOR_ULTRASOUND,
+    MAV_SENSOR_ROTATION_PITCH_90,
+    MAV_SENSOR_ROTATION_PITCH_270,
     MAV_SENSOR_ROTATION_YAW_180,
     Flavour,
     check_flavour,
@@ -34,16 +39,55 @@ from services.sim.autopilot_emulator import (
     DistanceSensorConfig,
     EmulatorConfig,
     EmulatorStats,
+    RangeProvider,
 )
 
 INITIAL_MODE: dict[Flavour, str] = {"px4": "POSCTL", "ardupilot": "GUIDED"}
 SONAR_CONE_RINGS = 2  # rings of rays inside the beam besides the axis
 SONAR_CONE_AZIMUTHS = 8  # rays per ring
+MAV_DISTANCE_SENSOR_LASER = 0  # MAV_DISTANCE_SENSOR
+RANGEFINDER_CONE_RINGS = 1  # a narrow laser beam: the axis and one ring at its edge
 
 
 def _finite_vec3(name: str, v: tuple[float, ...]) -> None:
     if len(v) != 3 or not all(math.isfinite(c) for c in v):
         raise ValueError(f"{name}: expected 3 finite numbers, got {list(v)!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RangefinderConfig:
+    """One laser rangefinder (`[[rangefinder]]`), sent as DISTANCE_SENSOR type LASER.
+
+    The defaults are a downward altitude lidar like the Benewake TFmini Plus (datasheet:
+    0.1-12 m, 3.6 deg field of view, 1-1000 Hz frame rate), read at 50 Hz.
+    """
+
+    mavlink_id: int = 1  # DISTANCE_SENSOR.id (the backward sonar is 0)
+    orientation: int = MAV_SENSOR_ROTATION_PITCH_270  # 25 down; 24 (PITCH_90) up
+    min_m: float = 0.1
+    max_m: float = 12.0
+    fov_deg: float = 3.6  # full beam angle; the nearest echo inside the beam is reported
+    hz: float = 50.0
+    noise_m: float = 0.0  # gaussian sigma added to echoes
+    offset_m: tuple[float, float, float] = (0.0, 0.0, -0.05)  # body FLU: under the frame
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.mavlink_id <= 255:
+            raise ValueError(f"mavlink_id: {self.mavlink_id} not in [0, 255]")
+        if sonar_geometry(self.orientation) is None:
+            raise ValueError(f"orientation: {self.orientation} has no supported ray direction "
+                             f"(e.g. {MAV_SENSOR_ROTATION_PITCH_270} down, "
+                             f"{MAV_SENSOR_ROTATION_PITCH_90} up)")
+        if not 0.0 <= self.min_m < self.max_m <= 655.0:
+            raise ValueError(f"max_m: need 0 <= min_m < max_m <= 655, got {self.min_m}, "
+                             f"{self.max_m}")
+        if not (math.isfinite(self.fov_deg) and 0.0 < self.fov_deg < 180.0):
+            raise ValueError(f"fov_deg: must be in (0, 180), got {self.fov_deg!r}")
+        if not (math.isfinite(self.hz) and 0.0 < self.hz <= 1000.0):
+            raise ValueError(f"hz: must be in (0, 1000], got {self.hz!r}")
+        if not (math.isfinite(self.noise_m) and self.noise_m >= 0.0):
+            raise ValueError(f"noise_m: must be finite and >= 0, got {self.noise_m!r}")
+        _finite_vec3("offset_m", self.offset_m)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -75,6 +119,8 @@ class VehicleSimConfig(ServiceConfig):
     sonar_noise_m: float = 0.0  # gaussian sigma added to echoes
     sonar_hz: float = 20.0
     sonar_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # body FLU
+    # laser rangefinders; default: one downward (the floor); () flies none
+    rangefinder: tuple[RangefinderConfig, ...] = (RangefinderConfig(),)
     seed: int = 0  # noise generator seed
 
     def __post_init__(self) -> None:
@@ -116,6 +162,10 @@ class VehicleSimConfig(ServiceConfig):
         if not (math.isfinite(self.sonar_fov_deg) and 0.0 < self.sonar_fov_deg < 180.0):
             raise ValueError(f"sonar_fov_deg: must be in (0, 180), got {self.sonar_fov_deg!r}")
         _finite_vec3("sonar_offset_m", self.sonar_offset_m)
+        ids = [r.mavlink_id for r in self.rangefinder] + ([self.sonar_mavlink_id] * self.sonar)
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"rangefinder: mavlink_id used twice (sonar_mavlink_id included) "
+                             f"in {ids}")
         SIM_TRUTH.check_rate(self.truth_hz, "truth_hz")
 
     @property
@@ -136,11 +186,11 @@ class VehicleSimConfig(ServiceConfig):
 # --------------------------------------------------------------------------- pure parts
 
 
-def sonar_cone(fov_rad: float) -> npt.NDArray[np.float64]:
+def sonar_cone(fov_rad: float, rings: int = SONAR_CONE_RINGS) -> npt.NDArray[np.float64]:
     """Unit directions (sensor frame, axis +x) sampling a beam of full angle fov_rad."""
     dirs = [(1.0, 0.0, 0.0)]
-    for ring in range(1, SONAR_CONE_RINGS + 1):
-        theta = 0.5 * fov_rad * ring / SONAR_CONE_RINGS
+    for ring in range(1, rings + 1):
+        theta = 0.5 * fov_rad * ring / rings
         for k in range(SONAR_CONE_AZIMUTHS):
             phi = 2.0 * math.pi * k / SONAR_CONE_AZIMUTHS
             dirs.append(
@@ -149,16 +199,17 @@ def sonar_cone(fov_rad: float) -> npt.NDArray[np.float64]:
     return np.array(dirs, dtype=np.float64)
 
 
-def backward_range(
+def beam_range(
     world: World,
     state: TrueState,
     cone_body: npt.NDArray[np.float64],
     offset_body_m: Vec3,
     max_m: float,
 ) -> float:
-    """Nearest echo (m) in a backward-facing beam from the true pose; inf if none within max_m.
+    """Nearest echo (m) in a beam from the true pose; inf if none within max_m.
 
-    `cone_body` holds the beam's directions in the body frame (already pointing backwards).
+    `cone_body` holds the beam's directions in the body frame (e.g. pointing backwards or
+    down). The vehicle model is level (no roll or pitch), so the beam turns with yaw only.
     """
     yaw = state.yaw_rad
     origin = np.add(state.position_m, body_to_world(offset_body_m, yaw))
@@ -166,6 +217,48 @@ def backward_range(
     rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     ranges = world.raycast(origin, cone_body @ rot.T, max_m)
     return float(np.min(ranges))
+
+
+def rangefinder_cone(rf: RangefinderConfig) -> npt.NDArray[np.float64]:
+    """The beam's unit directions in the body frame, axis along the sensor's orientation."""
+    geometry = sonar_geometry(rf.orientation)
+    assert geometry is not None  # checked by RangefinderConfig
+    az, rotation = geometry
+    c, s = math.cos(az), math.sin(az)
+    rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    cone = sonar_cone(math.radians(rf.fov_deg), RANGEFINDER_CONE_RINGS)
+    return np.asarray(cone @ (rotation @ rz).T, dtype=np.float64)
+
+
+def rangefinder_sensor(rf: RangefinderConfig) -> DistanceSensorConfig:
+    """The DISTANCE_SENSOR the emulator sends for a laser rangefinder."""
+    fov = math.radians(rf.fov_deg)
+    return DistanceSensorConfig(
+        sensor_id=rf.mavlink_id, orientation=rf.orientation,
+        sensor_type=MAV_DISTANCE_SENSOR_LASER, min_distance_m=rf.min_m, max_distance_m=rf.max_m,
+        horizontal_fov_rad=fov, vertical_fov_rad=fov, rate_hz=rf.hz,
+    )
+
+
+RANGEFINDER_NAMES = {MAV_SENSOR_ROTATION_PITCH_270: "down", MAV_SENSOR_ROTATION_PITCH_90: "up"}
+
+
+def executor_sonar_tables(cfg: VehicleSimConfig) -> list[dict[str, Any]]:
+    """The velocity executor's `[[sonar]]` entries for the rangefinders this vehicle flies.
+
+    One per DISTANCE_SENSOR: the backward sonar as scan/sonar, each laser rangefinder as
+    scan/range_<down|up|id>, with the sensor's id, orientation and mount offset.
+    """
+    tables: list[dict[str, Any]] = []
+    if cfg.sonar:
+        tables.append({"sensor_id": "sonar", "mavlink_id": cfg.sonar_mavlink_id,
+                       "orientation": MAV_SENSOR_ROTATION_YAW_180,
+                       "mount_offset_m": list(cfg.sonar_offset_m)})
+    for rf in cfg.rangefinder:
+        name = RANGEFINDER_NAMES.get(rf.orientation, str(rf.mavlink_id))
+        tables.append({"sensor_id": f"range_{name}", "mavlink_id": rf.mavlink_id,
+                       "orientation": rf.orientation, "mount_offset_m": list(rf.offset_m)})
+    return tables
 
 
 def emulator_config(cfg: VehicleSimConfig, world: World) -> EmulatorConfig:
@@ -187,6 +280,8 @@ def emulator_config(cfg: VehicleSimConfig, world: World) -> EmulatorConfig:
         if cfg.sonar
         else None
     )
+    sensors = ((sonar,) if sonar is not None else ()) + tuple(
+        rangefinder_sensor(rf) for rf in cfg.rangefinder)
     return EmulatorConfig(
         autopilot=AutopilotParams(
             flavour=flavour,
@@ -197,7 +292,7 @@ def emulator_config(cfg: VehicleSimConfig, world: World) -> EmulatorConfig:
         ),
         vehicle=VehicleModelParams(tau_s=cfg.tau_s, a_max_m_s2=cfg.a_max_m_s2,
                                    yaw_tau_s=cfg.yaw_tau_s),
-        distance_sensor=sonar,
+        distance_sensors=sensors,
         host=cfg.host,
         port=cfg.port,
         physics_rate_hz=cfg.physics_hz,
@@ -205,6 +300,26 @@ def emulator_config(cfg: VehicleSimConfig, world: World) -> EmulatorConfig:
         initial_position_m=(float(position[0]), float(position[1]), float(position[2])),
         initial_yaw_rad=yaw,
     )
+
+
+def range_provider(cfg: VehicleSimConfig, world: World) -> RangeProvider:
+    """What each DISTANCE_SENSOR reads: its beam ray cast in the world from the true pose."""
+    cone = -sonar_cone(math.radians(cfg.sonar_fov_deg))  # axis -x: backwards
+    rng = np.random.default_rng(cfg.seed)
+    # DISTANCE_SENSOR.id -> (beam in the body frame, offset, max range, noise sigma)
+    beams = {cfg.sonar_mavlink_id: (cone, cfg.sonar_offset_m, cfg.sonar_max_m,
+                                    cfg.sonar_noise_m)}
+    for rf in cfg.rangefinder:
+        beams[rf.mavlink_id] = (rangefinder_cone(rf), rf.offset_m, rf.max_m, rf.noise_m)
+
+    def read(ds: DistanceSensorConfig, state: TrueState) -> float | None:
+        beam, offset, max_m, noise_m = beams[ds.sensor_id]
+        d = beam_range(world, state, beam, offset, max_m)
+        if math.isfinite(d) and noise_m > 0.0:
+            d = max(0.0, d + float(rng.normal(0.0, noise_m)))
+        return d
+
+    return read
 
 
 # --------------------------------------------------------------------------- service
@@ -234,15 +349,7 @@ def sim_stats(
 def run_vehicle_sim(cfg: VehicleSimConfig) -> int:
     world = cfg.load_world()
     emu_cfg = emulator_config(cfg, world)
-    cone = -sonar_cone(math.radians(cfg.sonar_fov_deg))  # axis -x: backwards
-    rng = np.random.default_rng(cfg.seed)
-
-    def sonar_range(state: TrueState) -> float | None:
-        d = backward_range(world, state, cone, cfg.sonar_offset_m, cfg.sonar_max_m)
-        if math.isfinite(d) and cfg.sonar_noise_m > 0.0:
-            d = max(0.0, d + float(rng.normal(0.0, cfg.sonar_noise_m)))
-        return d
-
+    sonar_range = range_provider(cfg, world)
     with Service(cfg.identity, cfg.session, host_clock=cfg.host_clock) as svc:
         emu = AutopilotEmulator(emu_cfg, clock=svc.clock, range_provider=sonar_range)
         truth_out = svc.publisher(SIM_TRUTH)

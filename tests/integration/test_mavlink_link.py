@@ -82,7 +82,7 @@ def make_rig() -> Iterator[Callable[..., Rig]]:
             initial_position_m=(1.0, 2.0, 1.5),
             initial_yaw_rad=yaw_rad,
         )
-        emu = AutopilotEmulator(cfg, range_provider=lambda _s: range_m[0], on_step=notify)
+        emu = AutopilotEmulator(cfg, range_provider=lambda _ds, _s: range_m[0], on_step=notify)
         emu.open()
         closers.append(emu.close)
         link = MavlinkLink(emu.companion_url, source_system=1)

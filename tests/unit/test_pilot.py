@@ -10,6 +10,7 @@ import pytest
 
 from dkb_common.sim.pilot import (
     ConstantPush,
+    HandTilt,
     ObliquePush,
     PilotObservation,
     WallAttempts,
@@ -87,7 +88,7 @@ def run_wall_attempts(cfg: WallAttemptsConfig, yaw: float = 0.0) -> list[tuple[f
 @pytest.mark.parametrize("yaw", [0.0, 1.0])
 def test_wall_attempts_push_at_the_wall_repeatedly(yaw: float) -> None:
     """Scenario A: >= 5 pushes at the wall in ~60 s, some oblique, backing off in between."""
-    cfg = WallAttemptsConfig()
+    cfg = WallAttemptsConfig(tilt_deg=0.0)  # level pushes: exact magnitudes
     assert len(cfg.angles_deg) >= 5 and 55.0 <= cfg.duration_s <= 70.0
     assert any(abs(a) >= 15 for a in cfg.angles_deg)
     log = run_wall_attempts(cfg, yaw)
@@ -158,7 +159,7 @@ def test_waypoint_course_completes_scenario_b_in_free_space() -> None:
 
 def test_waypoint_course_reacts_with_a_lag() -> None:
     """The force follows a new target through the reaction low-pass, not in one step."""
-    cfg = WaypointCourseConfig(reaction_tau_s=0.3)
+    cfg = WaypointCourseConfig(reaction_tau_s=0.3, tilt_deg=0.0)
     pilot = WaypointCourse(cfg, [(5.0, 0.0, 0.9)])
     assert not pilot.force(0.0, obs()).any()
     f1 = pilot.force(0.3, obs())
@@ -191,3 +192,85 @@ def test_make_pilot_registry() -> None:
         make_pilot("wall_attempts", {"speed": 1.0})
     with pytest.raises(ValueError, match="waypoint"):
         make_pilot("waypoint_course", {}, load_world("A"))
+
+
+def test_hand_tilt_is_seeded_small_slow_and_keeps_the_push() -> None:
+    """HandTilt: the same seed gives the same tilt, of one sign, between 0.2 and 1 times the
+    amplitude, changing slowly; the tilted force keeps its magnitude and horizontal direction."""
+    ts = np.arange(0.0, 60.0, 0.01)
+    a = HandTilt(amplitude_deg=3.0, seed=7)
+    e = np.array([a.elevation_rad(t) for t in ts])
+    np.testing.assert_array_equal(e, [HandTilt(amplitude_deg=3.0, seed=7).elevation_rad(t)
+                                      for t in ts])
+    other = np.array([HandTilt(amplitude_deg=3.0, seed=8).elevation_rad(t) for t in ts])
+    assert not np.allclose(e, other)
+    mag = np.abs(e)
+    assert np.all(np.sign(e) == np.sign(e[0]))
+    assert mag.min() >= 0.2 * math.radians(3.0) - 1e-12 and mag.max() <= math.radians(3.0)
+    assert np.abs(np.diff(e)).max() / 0.01 < math.radians(3.0)  # well under amplitude per s
+    f = np.array([3.0, -1.0, 0.0])
+    g = a.apply(f, 5.0)
+    assert np.linalg.norm(g) == pytest.approx(np.linalg.norm(f))
+    assert math.atan2(g[1], g[0]) == pytest.approx(math.atan2(f[1], f[0]))
+    assert math.asin(g[2] / np.linalg.norm(g)) == pytest.approx(a.elevation_rad(5.0))
+    np.testing.assert_array_equal(a.apply(np.array([0.0, 0.0, 2.0]), 5.0), [0.0, 0.0, 2.0])
+    with pytest.raises(ValueError, match="tilt_deg"):
+        HandTilt(amplitude_deg=math.nan)
+
+
+def test_waypoint_course_tilts_and_changes_altitude_past_the_crate() -> None:
+    """Scenario B: every push while flying has a vertical part (the hand's tilt); the pilot
+    descends to about 0.7 m beside the crate, climbs back and holds 0.9 m elsewhere."""
+    w = load_world("B")
+    pilot = WaypointCourse.from_world(WaypointCourseConfig(), w)
+    forces = []
+    original = pilot.force
+
+    def logged(t: float, o: PilotObservation) -> np.ndarray:
+        f = original(t, o)
+        forces.append((pilot.index, f))
+        return f
+
+    pilot.force = logged  # type: ignore[method-assign]
+    path, _ = fly_course(pilot, "B", 120.0)
+    assert pilot.completed
+    z = np.array(path)[:, 2]
+    assert 0.68 <= z.min() <= 0.74
+    low_wp = next(i for i, wp in enumerate(w.waypoints) if wp.position_m[2] < 0.85)
+    level = [k for k, (i, _) in enumerate(forces) if i < low_wp - 1]
+    assert np.abs(z[level] - 0.9).max() < 0.03  # held on the level legs before
+    assert abs(z[-1] - 0.9) < 0.05  # and back at the end
+    flying = [(i, f) for i, f in forces[50:] if np.linalg.norm(f[:2]) > 0.5]
+    assert flying and all(abs(f[2]) > 0.0 for _, f in flying)
+    tilts = [math.degrees(math.atan2(abs(f[2]), np.linalg.norm(f[:2])))
+             for i, f in flying if i < low_wp]
+    assert max(tilts) < 5.0  # a few degrees where the course is level
+
+
+def test_wall_attempts_tilt_and_hold_altitude() -> None:
+    """Scenario A: pushes are tilted by the hand, the pilot corrects and stays near home."""
+    cfg = WallAttemptsConfig()
+    pilot = WallAttempts(cfg)
+    p = np.array([0.0, 0.0, 0.9])
+    zs, fz = [], []
+    for i in range(int(cfg.duration_s / 0.01)):
+        f = pilot.force(i * 0.01, obs(p))
+        p = p + cfg.k1_m_s_per_n * f * 0.01
+        p[0] = min(p[0], 1.3)
+        zs.append(p[2])
+        if pilot.phase(i * 0.01)[0] == "push" and np.linalg.norm(f) > 1.0:
+            fz.append(f[2])
+    assert fz and all(v != 0.0 for v in fz)
+    assert np.abs(np.array(zs) - 0.9).max() < 0.05
+
+
+def test_altitude_hold_config_validation() -> None:
+    """Bad tilt or altitude-hold fields raise ValueError naming the field."""
+    with pytest.raises(ValueError, match="tilt_deg"):
+        WaypointCourseConfig(tilt_deg=-1.0)
+    with pytest.raises(ValueError, match="max_climb_m_s"):
+        WallAttemptsConfig(max_climb_m_s=math.inf)
+    with pytest.raises(ValueError, match="altitude_gain_1_s"):
+        WaypointCourseConfig(altitude_gain_1_s=-0.5)
+    with pytest.raises(ValueError, match="tilt_deg"):
+        ConstantPush(force_n=(1.0, 0.0, 0.0), tilt_deg=90.0)

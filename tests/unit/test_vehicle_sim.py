@@ -3,16 +3,26 @@
 from __future__ import annotations
 
 import math
+import tomllib
 from pathlib import Path
 
 import pytest
 
 from dkb_common.config import ConfigError, load_config
+from dkb_common.sim.vehicle_model import TrueState
 from dkb_common.sim.world import load_world
 from dkb_common.wire.messages import ServiceStatus, decode, encode
 from dkb_common.wire.topology import SIM_TRUTH
 from services.sim.autopilot_emulator import EmulatorStats
-from services.sim.vehicle_sim import VehicleSimConfig, emulator_config, sim_stats
+from services.sim.vehicle_sim import (
+    MAV_DISTANCE_SENSOR_LASER,
+    RangefinderConfig,
+    VehicleSimConfig,
+    emulator_config,
+    executor_sonar_tables,
+    range_provider,
+    sim_stats,
+)
 
 WALL = """
 [world]
@@ -126,3 +136,79 @@ def test_stats_from_the_emulator(tmp_path: Path) -> None:
                            uptime_s=1.0, loops=(), inputs=(), stats=st)
     back = decode(encode(status), ServiceStatus).stats
     assert back is not None and back._to_wire() == st._to_wire()
+
+
+UP = "[[rangefinder]]\nmavlink_id = 1\n[[rangefinder]]\nmavlink_id = 2\norientation = 24\n"
+
+
+def sim_config(tmp_path: Path, tail: str = "", **keys: object) -> VehicleSimConfig:
+    path = write_config(tmp_path, "B", **keys)
+    path.write_text(path.read_text() + tail)
+    return load_config(VehicleSimConfig, str(path), defaults=["identity.name=vehicle_sim"])
+
+
+def test_downward_laser_by_default(tmp_path: Path) -> None:
+    """By default the vehicle flies the backward sonar (id 0) and a downward laser (id 1,
+    PITCH_270, type LASER, 0.1-12 m, 3.6 deg, 50 Hz); the emulator sends both."""
+    emu = emulator_config(cfg := sim_config(tmp_path), cfg.load_world())
+    sonar, down = emu.distance_sensors
+    assert (sonar.sensor_id, sonar.orientation) == (0, 4)
+    assert (down.sensor_id, down.orientation, down.sensor_type) == (
+        1, 25, MAV_DISTANCE_SENSOR_LASER)
+    assert (down.min_distance_m, down.max_distance_m, down.rate_hz) == (0.1, 12.0, 50.0)
+    assert math.degrees(down.horizontal_fov_rad) == pytest.approx(3.6)
+
+
+def test_rangefinders_read_floor_and_ceiling(tmp_path: Path) -> None:
+    """In world B at 0.7 m the downward laser (5 cm under the frame) reads 0.65 m to the
+    floor and an upward one 1.1 m - 0.05 m to the ceiling; the sonar sees the wall behind."""
+    cfg = sim_config(tmp_path, UP.replace("orientation = 24", "orientation = 24\n"
+                                          "offset_m = [0.0, 0.0, 0.05]"))
+    world = cfg.load_world()
+    read = range_provider(cfg, world)
+    sensors = {ds.sensor_id: ds for ds in emulator_config(cfg, world).distance_sensors}
+    state = TrueState(position_m=(3.45, 2.4, 0.7), yaw_rad=0.0)
+    assert read(sensors[1], state) == pytest.approx(0.65)
+    assert read(sensors[2], state) == pytest.approx(1.05)
+    assert read(sensors[0], TrueState(position_m=(1.0, 0.95, 0.9))) == pytest.approx(1.0)
+
+
+def test_executor_sonar_tables_match_the_sensors(tmp_path: Path) -> None:
+    """The executor's [[sonar]] entries name each sensor's id, orientation and offset, and
+    the shipped deploy/sim/velocity_executor.toml holds the same ones."""
+    from dkb_common.core.rangefinder import SonarConfig  # the executor's entry type
+    tables = executor_sonar_tables(sim_config(tmp_path, UP))
+    assert [(t["sensor_id"], t["mavlink_id"], t["orientation"]) for t in tables] == [
+        ("sonar", 0, 4), ("range_down", 1, 25), ("range_up", 2, 24)]
+    for t in tables:
+        SonarConfig(**{**t, "mount_offset_m": tuple(t["mount_offset_m"])})
+    deploy = Path(__file__).resolve().parents[2] / "deploy" / "sim"
+    shipped = tomllib.loads((deploy / "velocity_executor.toml").read_text())["sonar"]
+    assert shipped == executor_sonar_tables(sim_config(tmp_path))
+
+
+@pytest.mark.parametrize(
+    ("tail", "problem"),
+    [("[[rangefinder]]\norientation = 99\n", "orientation: 99 has no supported ray"),
+     ("[[rangefinder]]\nmavlink_id = 0\n", "mavlink_id used twice"),
+     ("[[rangefinder]]\nfov_deg = 0.0\n", "fov_deg"),
+     ("[[rangefinder]]\nmin_m = 5.0\nmax_m = 1.0\n", "max_m")],
+)
+def test_bad_rangefinder_is_a_config_error(tmp_path: Path, tail: str, problem: str) -> None:
+    """A rangefinder without a ray direction, a shared id or a bad range is refused by name."""
+    with pytest.raises(ConfigError, match="rangefinder") as err:
+        sim_config(tmp_path, tail)
+    assert problem in str(err.value)
+
+
+def test_rangefinder_defaults_are_the_lidar() -> None:
+    """The defaults are the datasheet figures of the altitude lidar (TFmini Plus) at 50 Hz."""
+    rf = RangefinderConfig()
+    assert (rf.orientation, rf.min_m, rf.max_m, rf.fov_deg, rf.hz) == (25, 0.1, 12.0, 3.6, 50.0)
+
+
+def test_emulator_refuses_two_sensors_with_one_id() -> None:
+    """Two DISTANCE_SENSOR streams with one id could not be told apart: refused by name."""
+    from services.sim.autopilot_emulator import DistanceSensorConfig, EmulatorConfig
+    with pytest.raises(ValueError, match="distance_sensors: sensor_id used twice"):
+        EmulatorConfig(distance_sensors=(DistanceSensorConfig(), DistanceSensorConfig()))

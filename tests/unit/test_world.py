@@ -316,19 +316,86 @@ def test_scenario_b_room_and_corridor_widths() -> None:
         assert w.raycast(p, y).sum() == pytest.approx(1.9)
     for p in ([3.0, 2.4, 0.9], [3.5, 2.0, 0.9]):  # passage between inner_cap and crate_north
         assert w.raycast(p, x).sum() == pytest.approx(2.0)
-    assert w.raycast([2.4, 2.4, 0.9], [[0, 0, 1]])[0] == math.inf  # no ceiling ("sides")
+    up_down = w.raycast([3.0, 2.4, 0.9], [[0, 0, 1], [0, 0, -1]])  # ceiling and floor
+    np.testing.assert_allclose(up_down, [0.9, 0.9])
 
 
 def test_scenario_b_course_is_in_free_space() -> None:
-    """B: every waypoint and every straight leg between them keeps >= 0.7 m clearance."""
+    """B: every waypoint and every straight leg between them keeps >= 0.7 m clearance (floor
+    and ceiling included); one waypoint past the crate is at 0.7 m, the others at 0.9 m."""
     w = load_world("B")
     pts = [np.array(w.start_position_m)] + [np.array(p.position_m) for p in w.waypoints]
     assert len(w.waypoints) >= 5
-    assert all(p[2] == pytest.approx(0.9) for p in pts)
+    assert sorted(round(float(p[2]), 3) for p in pts)[:2] == [0.7, 0.9]
+    low = [p for p in pts if p[2] < 0.85]
+    assert len(low) == 1 and low[0][0] > 2.2 and 1.9 < low[0][1] < 2.9  # beside the crate
     for a, b in itertools.pairwise(pts):
         leg = a + np.linspace(0, 1, 200)[:, None] * (b - a)
-        assert w.clearances(leg).min() >= 0.7
+        assert w.clearances(leg).min() >= 0.7 - 1e-9
     # The course goes through both lanes and the passage.
     ys = [p[1] for p in pts]
     assert min(ys) < 1.9 and max(ys) > 2.9 and any(1.9 < y < 2.9 and p[0] > 2.2
                                                    for y, p in zip(ys, pts, strict=True))
+
+
+def floor_room(floor_z_m: float | None = None, ceiling_z_m: float | None = None) -> World:
+    return World(name="r", bounds_min_m=(0, 0, 0), bounds_max_m=(4, 4, 1.8),
+                 floor_z_m=floor_z_m, ceiling_z_m=ceiling_z_m)
+
+
+def test_floor_and_ceiling_bound_rays_and_clearance() -> None:
+    """A floor and a ceiling are planes: rays down and up end on them, clearance counts both
+    (0.9 m to each at 0.9 m in a 1.8 m room), a point below the floor has clearance 0."""
+    w = floor_room(floor_z_m=0.0, ceiling_z_m=1.8)
+    d = np.array([[0, 0, -1], [0, 0, 1], [1, 0, -1], [1, 0, 0]], dtype=float)
+    r = w.raycast([2.0, 2.0, 0.9], d)
+    np.testing.assert_allclose(r[:3], [0.9, 0.9, 0.9 * math.sqrt(2)])
+    assert math.isinf(r[3])  # level rays never meet the planes
+    assert w.clearance([2.0, 2.0, 0.9]) == pytest.approx(0.9)
+    assert w.clearance([2.0, 2.0, 0.7]) == pytest.approx(0.7)
+    assert w.clearance([2.0, 2.0, 1.5]) == pytest.approx(0.3)
+    assert w.clearance([2.0, 2.0, -0.1]) == 0.0
+    assert w.raycast([2.0, 2.0, -0.1], [[1, 0, 0]])[0] == 0.0  # inside the floor
+    np.testing.assert_allclose(w.nearest_point([1.0, 1.0, 0.4]), [1.0, 1.0, 0.0])
+    per_ray = w.raycast(np.array([[1, 1, 0.5], [1, 1, 1.0]]), [[0, 0, -1], [0, 0, 1]])
+    np.testing.assert_allclose(per_ray, [0.5, 0.8])
+    assert w.raycast([2.0, 2.0, 0.9], [[0, 0, -1]], max_range_m=0.5)[0] == math.inf
+
+
+def test_without_floor_clearance_ignores_the_ground() -> None:
+    """No floor or ceiling: nothing below or above counts (the default of World)."""
+    w = floor_room()
+    assert math.isinf(w.clearance([2.0, 2.0, 0.1]))
+    assert math.isinf(w.raycast([2.0, 2.0, 0.9], [[0, 0, -1]])[0])
+
+
+def test_floor_and_ceiling_validate() -> None:
+    """A ceiling at or below the floor, or a non-finite height, is an error naming it."""
+    with pytest.raises(ValueError, match="floor_z_m must be < ceiling_z_m"):
+        floor_room(floor_z_m=1.0, ceiling_z_m=1.0)
+    with pytest.raises(ValueError, match="ceiling_z_m"):
+        floor_room(ceiling_z_m=math.inf)
+
+
+@pytest.mark.parametrize(
+    ("line", "message"),
+    [("floor = 1", r"\[world\].*floor must be true or false"),
+     ('walls = "all"\nfloor = true', r"\[world\].*walls = \"all\" already has a floor")],
+)
+def test_floor_keys_in_files(tmp_path: Path, line: str, message: str) -> None:
+    """`floor` and `ceiling` are booleans, and not given twice with walls = "all"."""
+    path = tmp_path / "w.toml"
+    path.write_text('[world]\nname = "w"\nbounds_min_m = [0, 0, 0]\nbounds_max_m = [4, 4, 2]\n'
+                    f'{line}\n[start]\nposition_m = [2, 2, 1]\n')
+    with pytest.raises(WorldError, match=message):
+        load_world(path)
+
+
+def test_shipped_worlds_have_a_floor() -> None:
+    """A and B count the floor, B also its ceiling; wall (the paper's plane) has neither."""
+    assert (load_world("A").floor_z_m, load_world("A").ceiling_z_m) == (0.0, None)
+    assert (load_world("B").floor_z_m, load_world("B").ceiling_z_m) == (0.0, 1.8)
+    assert (load_world("wall").floor_z_m, load_world("wall").ceiling_z_m) == (None, None)
+    b = load_world("B")
+    assert b.clearance([3.45, 2.4, 0.9]) == pytest.approx(0.75)  # the crate, not the floor
+    assert b.clearance([3.45, 2.4, 0.7]) == pytest.approx(0.7)  # the floor
