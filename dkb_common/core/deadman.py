@@ -9,7 +9,7 @@ returns.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from enum import Enum
 from types import MappingProxyType
@@ -191,10 +191,38 @@ def limit_rise(last_m_s: Vec3, new_m_s: Vec3, dt_s: float, a_max_m_s2: float) ->
     lower speed passes at once. a_max 0: no limit."""
     if a_max_m_s2 <= 0.0:
         return new_m_s
-    speed = math.sqrt(sum(v * v for v in new_m_s))
     cap = math.sqrt(sum(v * v for v in last_m_s)) + a_max_m_s2 * max(0.0, dt_s)
-    if speed <= cap:
-        return new_m_s
-    s = cap / speed
-    return (new_m_s[0] * s, new_m_s[1] * s, new_m_s[2] * s)
+    return limit_speed(new_m_s, cap)
 
+
+def limit_speed(v_m_s: Vec3, cap_m_s: float) -> Vec3:
+    """`v_m_s` scaled down to speed `cap_m_s` if faster (the direction kept)."""
+    speed = math.sqrt(sum(c * c for c in v_m_s))
+    if speed <= cap_m_s:
+        return v_m_s
+    s = max(0.0, cap_m_s) / speed
+    return (v_m_s[0] * s, v_m_s[1] * s, v_m_s[2] * s)
+
+
+def rise_cap_m_s(sent: Sequence[tuple[int, float]], now_ns: int, a_max_m_s2: float,
+                 window_ns: int) -> float:
+    """The fastest speed that may go out at now_ns, given the (t_ns, speed) sent before,
+    oldest first (none: at rest): at most a_max * dt above the last one (dt at most one
+    window) and at most a_max * window above the lowest speed that was out during the last
+    window, so that no window of that length sees the speed rise by more than a_max * window
+    however the sends are spaced. inf when a_max is 0 (no limit)."""
+    if a_max_m_s2 <= 0.0:
+        return math.inf
+    if not sent:
+        return 0.0
+    t_last, s_last = sent[-1]
+    cap = s_last + a_max_m_s2 * min(max(0.0, (now_ns - t_last) / 1e9), window_ns / 1e9)
+    start_ns = now_ns - window_ns
+    lowest = s_last
+    for t, speed in reversed(sent):
+        lowest = min(lowest, speed)
+        if t <= start_ns:  # the speed that was out when the window began
+            break
+    else:
+        lowest = 0.0  # no send that old: the vehicle was told nothing then, at rest
+    return min(cap, lowest + a_max_m_s2 * window_ns / 1e9)

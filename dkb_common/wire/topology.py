@@ -149,10 +149,13 @@ DROP, BLOCK = Congestion.DROP, Congestion.BLOCK
 BE, REL = Reliability.BEST_EFFORT, Reliability.RELIABLE
 
 SCAN: Topic[RangeScan] = Topic(
-    name="scan", pattern="scan/{sensor}", msg_type=RangeScan, kind=P, rate_hz=35.0,
+    # the rate of the slowest sensor that feeds the boundary (a 20 Hz ultrasonic beside the
+    # 35-40 Hz laser): a sonar between two echoes is not stale
+    name="scan", pattern="scan/{sensor}", msg_type=RangeScan, kind=P, rate_hz=20.0,
     priority=Priority.INTERACTIVE_HIGH, congestion=DROP, express=False, reliability=BE,
     latest_value=True, publishers=("sensor_publisher", "velocity_executor"),
-    subscribers=("boundary",), description="one range sensor's scan (laser or rangefinder)",
+    subscribers=("boundary", "velocity_executor"),
+    description="one range sensor's scan (laser or rangefinder)",
 )
 STATE: Topic[VehicleState] = Topic(
     name="state", pattern="state", msg_type=VehicleState, kind=P, rate_hz=50.0,
@@ -197,6 +200,13 @@ CLOCK: Topic[ClockSyncReply] = Topic(
     description="NTP-style clock exchange, queryable on the vehicle",
     request_type=ClockSyncRequest,
 )
+DKB_PARAMS: Topic[Boundary] = Topic(
+    name="dkb_params", pattern="dkb_params", msg_type=Boundary, kind=Q, rate_hz=None,
+    priority=Priority.DATA, congestion=BLOCK, express=False, reliability=REL,
+    latest_value=False, publishers=("velocity_executor",), subscribers=("boundary",),
+    description="the executor's [dkb] table in Boundary.params (no segments), for the "
+                "boundary's start check",
+)
 SIM_TRUTH: Topic[SimTruth] = Topic(
     name="sim/truth", pattern="sim/truth", msg_type=SimTruth, kind=P, rate_hz=100.0,
     priority=Priority.DATA, congestion=DROP, express=False, reliability=BE, latest_value=True,
@@ -213,8 +223,8 @@ SIM_EYES: Topic[SimTruth] = Topic(
 
 TOPICS: dict[str, Topic[Any]] = {
     t.name: t
-    for t in (SCAN, STATE, CMD_VELOCITY, BOUNDARY, HAPTIC, STATUS, SVC, CLOCK, SIM_TRUTH,
-              SIM_EYES)
+    for t in (SCAN, STATE, CMD_VELOCITY, BOUNDARY, HAPTIC, STATUS, SVC, CLOCK, DKB_PARAMS,
+              SIM_TRUTH, SIM_EYES)
 }
 
 

@@ -26,6 +26,11 @@ stale state). PX4's collision prevention uses a fixed guess of this delay (CP_DE
 default); here the delay is measured: the scan's age from its stamp and the clock offset, the
 downlink from the exchanges' round trip. `Boundary.compensation_s` is the largest t_a - t_s
 applied. The decisions are `dkb_common.core.boundary_fusion`; this module moves the bytes.
+
+The [dkb] table is checked against the velocity executor's (`dkb_params`, at start and when the
+executor comes back; `dkb_common.core.dkb_table`): while a key differs nothing is published
+(the joystick fails safe); while the executor has not answered the check is pending and the
+boundary publishes (the onboard guard applies the executor's own table).
 """
 
 from __future__ import annotations
@@ -34,7 +39,8 @@ import math
 import threading
 import traceback
 from dataclasses import dataclass, field
-from typing import Literal
+
+import zenoh
 
 from dkb_common.config import ServiceConfig
 from dkb_common.core.boundary_fusion import (
@@ -46,10 +52,10 @@ from dkb_common.core.boundary_fusion import (
     held_scan,
     keep_scan,
 )
-from dkb_common.core.params import DKBParams
+from dkb_common.core.dkb_table import CheckState, DKBTable, ParamsCheck, check_answer
 from dkb_common.wire.messages import RangeScan
 from dkb_common.wire.status import BoundaryStats
-from dkb_common.wire.topology import BOUNDARY, CMD_VELOCITY, SCAN, STATE
+from dkb_common.wire.topology import BOUNDARY, CMD_VELOCITY, DKB_PARAMS, SCAN, STATE, SVC
 from services.common.lifecycle import Worker
 from services.common.rate import RateMeter
 from services.common.vehicle_clock import VehicleClock
@@ -62,44 +68,15 @@ TIMER_AFTER_PERIODS = 1.5  # the timer publishes once no laser scan triggered fo
 SETPOINT_HZ = CMD_VELOCITY.hz()
 
 
-def _positive(name: str, value: float) -> None:
-    if not (math.isfinite(value) and value > 0.0):
-        raise ValueError(f"{name}: must be finite and > 0, got {value!r}")
+# the start check of the [dkb] table: asked at once when the executor's liveliness token
+# appears, every PARAMS_RETRY_S while pending or different, every PARAMS_RECHECK_S once agreed
+PARAMS_CHECK_HZ = 5.0
+PARAMS_QUERY_TIMEOUT_S = 0.5
+PARAMS_RETRY_S = 1.0
+PARAMS_RECHECK_S = 5.0
+EXECUTOR = "velocity_executor"
 
-
-@dataclass(frozen=True, kw_only=True)
-class DKBTable:
-    """The shared DKB parameters (eq. 5-7) that the boundary hands to the joystick."""
-
-    v_max_m_s: float = 0.5
-    d_sf_m: float = 0.6
-    d_th_m: float = 1.0
-    mode: Literal["strict", "paper"] = "strict"
-    unobserved: Literal["blocked", "capped", "free"] = "blocked"
-    unobserved_speed_m_s: float = 0.1
-    minima_window_deg: float = 10.0
-
-    def __post_init__(self) -> None:
-        for name in ("v_max_m_s", "d_sf_m", "d_th_m", "minima_window_deg"):
-            _positive(name, getattr(self, name))
-        s = self.unobserved_speed_m_s
-        if not (math.isfinite(s) and 0.0 <= s <= self.v_max_m_s):
-            raise ValueError(f"unobserved_speed_m_s: must be in [0, v_max_m_s], got {s!r}")
-        if self.minima_window_deg > 180.0:
-            raise ValueError(f"minima_window_deg: must be <= 180, got {self.minima_window_deg!r}")
-
-    def params(self, *, k1: float = 1.0, k2: float = 1.0) -> DKBParams:
-        return DKBParams(
-            k1=k1,
-            k2=k2,
-            v_max=self.v_max_m_s,
-            d_sf=self.d_sf_m,
-            d_th=self.d_th_m,
-            mode=self.mode,
-            unobserved=self.unobserved,
-            unobserved_speed_m_s=self.unobserved_speed_m_s,
-            minima_window_rad=math.radians(self.minima_window_deg),
-        )
+__all__ = ["BoundaryConfig", "BoundaryNode", "DKBTable", "run_boundary"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -164,7 +141,49 @@ class BoundaryNode:
             svc, cfg.clock_sync_period_s,
             truth=None if truth is None else service_clock(truth))
         self.worker = Worker("boundary:publish", self._work, svc.stop_event)
+        self._table = cfg.dkb.wire()
+        self._check = ParamsCheck()
+        self._check_due = threading.Event()  # ask now: at start, or the executor came back
+        self._check_due.set()
+        self._last_check_ns: int | None = None
+        svc.every(PARAMS_CHECK_HZ, self.check_params, name="dkb_params")
+        self._watch_executor()
         svc.set_stats(self.stats)
+
+    # the start check of the [dkb] table against the executor's
+
+    def _watch_executor(self) -> None:
+        key = self.svc.key(SVC, service=EXECUTOR)
+
+        def on_token(sample: zenoh.Sample) -> None:
+            if sample.kind is zenoh.SampleKind.PUT:
+                self._check_due.set()
+
+        try:
+            self.svc.session.liveliness().declare_subscriber(key, on_token, history=True)
+        except zenoh.ZError as e:  # e.g. refused by access control: the periodic asks remain
+            self.svc.log.warning("cannot watch %s (%s): the [dkb] check asks every %.0f s",
+                                 key, e, PARAMS_RECHECK_S)
+
+    def check_params(self, now_ns: int) -> None:
+        """Ask the executor for its [dkb] table when due and compare it with ours."""
+        every_s = PARAMS_RECHECK_S if self._check.state is CheckState.AGREED else PARAMS_RETRY_S
+        due = (self._last_check_ns is None or now_ns - self._last_check_ns >= every_s * 1e9)
+        if not (due or self._check_due.is_set()):
+            return
+        self._check_due.clear()
+        self._last_check_ns = now_ns
+        replies = self.svc.query(DKB_PARAMS, timeout_s=PARAMS_QUERY_TIMEOUT_S)
+        answer = dict(replies[0].params) if replies else None
+        before = self._check
+        self._check = check_answer(before, self._table, answer)
+        after = self._check
+        if after.blocks and (not before.blocks or after.differences != before.differences):
+            self.svc.log.error(
+                "[dkb] differs from the velocity executor's (%s): publishing no boundary "
+                "until they agree", "; ".join(after.differences))
+        elif after.state is not before.state and after.state is CheckState.AGREED:
+            self.svc.log.info("[dkb] agrees with the velocity executor's")
 
     # inputs (Zenoh's thread)
 
@@ -196,6 +215,11 @@ class BoundaryNode:
     # publishing (own thread)
 
     def publish_once(self, now_ns: int) -> bool:
+        if self._check.blocks:
+            self._skipped += 1
+            reason = "[dkb] differs from the velocity executor's"
+            self._skip_reason = self._last_skip = reason
+            return False
         with self._held_lock:
             held = self._held
         extra = self.extra_latency_s()
@@ -260,6 +284,9 @@ class BoundaryNode:
             compensation_ms=self._compensation_ms,
             extra_latency_ms=self._extra_ms,
             errors=self._errors,
+            params_check=self._check.state.value,
+            params_mismatches=self._check.mismatches,
+            params_differences="; ".join(self._check.differences)[:1024],
         )
 
     def run(self) -> int:

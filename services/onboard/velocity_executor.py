@@ -7,6 +7,11 @@ GUIDED at once, PX4 OFFBOARD after a pre-stream; dkb_common/core/engage.py), arm
 publishes VehicleState on `state` (dkb_common/core/telemetry.py), each DISTANCE_SENSOR as a
 one-ray RangeScan on `scan/<sensor_id>` (dkb_common/core/rangefinder.py), and serves `clock`.
 
+The onboard guard (dkb_common/core/guard.py, `guard = true` by default) limits every output by
+the boundary's rule on this vehicle's fresh scans: `scan/*` of its own side and the
+rangefinder scans it makes itself, fed straight in. The executor serves its `[dkb]` table on
+`dkb_params` for the boundary's start check.
+
 The parts below each do one job and take their link, clock and outputs as arguments, so the
 unit tests drive them in one process with a fake link; `run_velocity_executor` wires them to
 a Service.
@@ -17,6 +22,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Protocol, TypeVar
@@ -24,6 +30,7 @@ from typing import Protocol, TypeVar
 import zenoh
 
 from dkb_common.config import ServiceConfig
+from dkb_common.core.boundary_fusion import NO_SCANS, HeldScans, held_scan, keep_scan
 from dkb_common.core.deadman import (
     Accepted,
     DeadmanParams,
@@ -31,11 +38,13 @@ from dkb_common.core.deadman import (
     SetpointLimits,
     Verdict,
     admit,
-    limit_rise,
+    limit_speed,
+    rise_cap_m_s,
     safe_output,
     setpoint_from_msg,
     tick,
 )
+from dkb_common.core.dkb_table import DKBTable
 from dkb_common.core.engage import (
     CONFIG_FLAVOURS,
     EngageParams,
@@ -46,10 +55,13 @@ from dkb_common.core.engage import (
     engage_result,
     engage_step,
 )
+from dkb_common.core.frames import Vec3
+from dkb_common.core.guard import NO_VIEW, GuardView, guard, guard_view
 from dkb_common.core.rangefinder import SonarConfig, find_sonar, sonar_scan
 from dkb_common.core.telemetry import TelemetryState, link_ok, telemetry_step, vehicle_state
 from dkb_common.protocols.mavlink import DistanceSample, LinkSample
 from dkb_common.wire.messages import (
+    Boundary,
     InputCounters,
     RangeScan,
     Record,
@@ -57,11 +69,12 @@ from dkb_common.wire.messages import (
     VelocitySetpoint,
 )
 from dkb_common.wire.status import ExecutorStats
-from dkb_common.wire.topology import CMD_VELOCITY, SCAN, STATE
+from dkb_common.wire.topology import CMD_VELOCITY, DKB_PARAMS, SCAN, STATE
 from services.common.clock import Clock
 from services.drivers.mavlink_link import AutopilotLink, MavlinkLink
 from services.runtime import RateLimitedLog, Service
 
+NOTE_CUT_M_S = 0.1  # a guard cut this large is logged (rate-limited) with the scans behind it
 ENGAGE_HZ = 2.0  # engage loop; each mode/arm request waits up to COMMAND_TIMEOUT_S
 COMMAND_TIMEOUT_S = 0.4
 URL_PREFIXES = ("udpout:", "udpin:", "tcp:", "/dev/")
@@ -94,6 +107,11 @@ class VelocityExecutorConfig(ServiceConfig):
     sonar: tuple[SonarConfig, ...] = field(
         default_factory=lambda: (SonarConfig(sensor_id="sonar"),)
     )
+    # the onboard guard: every set point limited by the boundary's rule on the newest onboard
+    # scans before it goes out; false: off (for comparisons only)
+    guard: bool = True
+    # the DKB parameters: the same [dkb] table as the boundary's (checked by it at start)
+    dkb: DKBTable = field(default_factory=DKBTable)
 
     def __post_init__(self) -> None:
         url = self.mavlink_url
@@ -205,14 +223,96 @@ class SetpointIntake:
             return self._state.last
 
 
+class OnboardGuard:
+    """The onboard guard: the newest scans of this vehicle (scan/* and the executor's own
+    rangefinders) and the limit of each output by `guard` (dkb_common/core/guard.py)."""
+
+    def __init__(self, cfg: VelocityExecutorConfig, source: str, rep: Reporting) -> None:
+        self.on = cfg.guard
+        self.params = cfg.dkb.params()
+        self.stale_ms = SCAN.stale_ms()  # the scan topic's fresh limit
+        self._source = source
+        self._rep = rep
+        self._lock = threading.Lock()
+        self._held: HeldScans = NO_SCANS
+        self._view: GuardView = NO_VIEW
+        self.cuts = 0
+        self.cut_sum_m_s = 0.0
+        self.cut_max_m_s = 0.0
+        self.blocked = 0
+        self.unusable = 0
+        self.scan_age_ms: float | None = None
+        self.blocking = False
+
+    def on_scan(self, scan: RangeScan, key: str, now_ns: int) -> None:
+        """A scan from scan/* (Zenoh thread); the executor's own come through `feed`."""
+        if scan.source == self._source:
+            return  # one of ours, already fed
+        sensor = key.rsplit("/", 1)[-1]
+        if scan.sensor_id != sensor:
+            self.unusable += 1
+            self._rep.warn.warning(f"guard:{sensor}", f"{key}: sensor_id {scan.sensor_id!r} "
+                                   "does not match", now_ns)
+            return
+        self.feed(scan, now_ns)
+
+    def feed(self, scan: RangeScan, now_ns: int) -> None:
+        """Hold a scan and build the field of the fresh ones (once per new scan)."""
+        if not self.on:
+            return
+        try:
+            h = held_scan(scan)
+        except ValueError as e:
+            self.unusable += 1
+            self._rep.warn.warning(f"guard:{scan.sensor_id}", f"unusable scan: {e}", now_ns)
+            return
+        with self._lock:
+            self._held, kept = keep_scan(self._held, h)
+            if kept:
+                self._view = guard_view(self._held, now_ns, self.stale_ms, self.params,
+                                        self._view)
+
+    def apply(self, v: Vec3, r: float, now_ns: int) -> tuple[Vec3, float]:
+        """The output limited by the guard (unchanged when off): (velocity, yaw rate)."""
+        if not self.on:
+            return v, r
+        with self._lock:
+            self._view = view = guard_view(self._held, now_ns, self.stale_ms, self.params,
+                                           self._view)
+        oldest = view.oldest_stamp_ns
+        self.scan_age_ms = None if oldest is None else max(0.0, (now_ns - oldest) / 1e6)
+        res = guard(v, view.field, self.params)
+        if res.blocked != self.blocking:
+            if res.blocked:
+                self._rep.log.warning("guard: no fresh scan: holding")
+            else:
+                self._rep.log.info("guard: fresh scans again")
+            self.blocking = res.blocked
+        if res.blocked:
+            if v != (0.0, 0.0, 0.0):
+                self.blocked += 1
+            return res.velocity_m_s, 0.0
+        if res.reason is not None:
+            self.cuts += 1
+            self.cut_sum_m_s += res.cut_m_s
+            self.cut_max_m_s = max(self.cut_max_m_s, res.cut_m_s)
+            if res.cut_m_s >= NOTE_CUT_M_S:
+                ages = ", ".join(f"{sensor} {(now_ns - stamp) / 1e6:.0f} ms"
+                                 for sensor, stamp in view.scans)
+                self._rep.warn.warning("guard:cut", f"guard cut {res.cut_m_s:.2f} m/s "
+                                       f"(scans: {ages})", now_ns)
+        return res.velocity_m_s, r
+
+
 class VelocityStream:
     """The deadman's tick output to the autopilot, from the stream loop and on each accept."""
 
     def __init__(
         self, cfg: VelocityExecutorConfig, intake: SetpointIntake, link: AutopilotLink,
-        rep: Reporting,
+        rep: Reporting, onboard_guard: OnboardGuard | None = None,
     ) -> None:
         self._params = cfg.deadman_params()
+        self._guard = onboard_guard
         self._watchdog_ms = cfg.watchdog_ms
         self._intake = intake
         self._link = link
@@ -222,14 +322,18 @@ class VelocityStream:
         self.holding = True
         self.holds = 0  # fresh -> hold transitions (watchdog trips)
         self._a_max = cfg.max_accel_m_s2
-        self._sent: tuple[int, tuple[float, float, float]] | None = None  # when, what
+        # rises are limited within every window of one stream period (rise_cap_m_s)
+        self._window_ns = round(1e9 / cfg.stream_hz)
+        self._sent: deque[tuple[int, float]] = deque(maxlen=64)  # (when, speed) sent
         self.rise_limited = 0  # outputs whose speed rise was cut to max_accel_m_s2
 
     def send(self, now_ns: int) -> None:
         with self._lock:
             v, r, held = safe_output(tick(self._intake.last(), now_ns, self._params))
-            last_ns, last_v = self._sent if self._sent is not None else (now_ns, (0.0, 0.0, 0.0))
-            limited = limit_rise(last_v, v, (now_ns - last_ns) / 1e9, self._a_max)
+            if self._guard is not None:
+                v, r = self._guard.apply(v, r, now_ns)
+            limited = limit_speed(v, rise_cap_m_s(self._sent, now_ns, self._a_max,
+                                                  self._window_ns))
             self.rise_limited += limited != v
             v = limited
             if held != self.holding:
@@ -242,7 +346,7 @@ class VelocityStream:
                 self.holding = held
             if self._link.autopilot is None:
                 return
-            self._sent = (now_ns, v)
+            self._sent.append((now_ns, math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])))
             try:
                 self._link.send_velocity(v, r)
             except (OSError, RuntimeError, ValueError) as e:
@@ -286,8 +390,9 @@ class SonarRelay:
 
     def __init__(
         self, sonars: tuple[SonarConfig, ...], outs: Mapping[str, Sink[RangeScan]], source: str,
-        rep: Reporting,
+        rep: Reporting, feed: Callable[[RangeScan, int], None] | None = None,
     ) -> None:
+        self._feed = feed
         self._sonars = sonars
         self._outs = outs
         self._source = source
@@ -310,6 +415,8 @@ class SonarRelay:
             self._rep.warn.warning("sonar", f"DISTANCE_SENSOR {sample.sensor_id}: orientation "
                                    f"{sample.orientation} unsupported", sample.recv_ns)
             return
+        if self._feed is not None:
+            self._feed(scan, sample.recv_ns)  # the guard: straight in, no link
         if self._rep.stopping.is_set():
             return  # shutting down: the publishers are going away
         try:
@@ -382,10 +489,12 @@ class VelocityExecutor:
         self.link = link
         self._clock = clock
         self.intake = SetpointIntake(cfg, rep)
-        self.velocity = VelocityStream(cfg, self.intake, link, rep)
+        self.guard = OnboardGuard(cfg, source, rep)
+        self.velocity = VelocityStream(cfg, self.intake, link, rep, self.guard)
         self.state = StateReporter(cfg, link, state_out, source, rep,
                                    holding=lambda: self.velocity.holding)
-        self.sonar = SonarRelay(cfg.sonar, scan_outs, source, rep)
+        self.sonar = SonarRelay(cfg.sonar, scan_outs, source, rep, feed=self.guard.feed)
+        self._source = source
         self.engager = Engager(cfg, link, self.velocity, rep)
         link.add_listener(self.sonar.on_sample)
 
@@ -394,6 +503,16 @@ class VelocityExecutor:
         now = self._clock.now_ns()
         if self.intake.offer(msg, now):
             self.velocity.send(now)  # the stream loop keeps the autopilot fed
+
+    def on_scan(self, scan: RangeScan, key: str) -> None:
+        """A scan of this vehicle from scan/* (Zenoh thread), for the guard."""
+        self.guard.on_scan(scan, key, self._clock.now_ns())
+
+    def dkb_params(self, _payload: bytes | None = None) -> Boundary:
+        """The answer on `dkb_params`: this executor's [dkb] table in Boundary.params."""
+        return Boundary(source=self._source, seq=0, stamp_ns=max(0, self._clock.now_ns()),
+                        segments=(), params=self.cfg.dkb.wire(), scan_stamps=(),
+                        state_stamp_ns=0, compensation_s=0.0)
 
     def stream(self, now_ns: int) -> None:
         self.velocity.send(now_ns)
@@ -409,6 +528,7 @@ class VelocityExecutor:
         info = self.link.autopilot
         intake, dropped = self.intake, dict(self.intake.dropped)
         stream, eng = self.velocity.state, self.engager.state
+        g = self.guard
         return ExecutorStats(
             setpoints_accepted=intake.accepted,
             setpoints_reordered=0 if setpoints is None else setpoints.dropped_stale,
@@ -435,6 +555,13 @@ class VelocityExecutor:
             sonar_published=self.sonar.published,
             sonar_unmapped=self.sonar.unmapped,
             sonar_unsupported=self.sonar.unsupported,
+            guard=g.on,
+            guard_cuts=g.cuts,
+            guard_cut_mean_m_s=g.cut_sum_m_s / g.cuts if g.cuts else 0.0,
+            guard_cut_max_m_s=g.cut_max_m_s,
+            guard_blocked=g.blocked,
+            guard_scan_age_ms=g.scan_age_ms,
+            guard_scans_unusable=g.unusable,
         )
 
 
@@ -453,6 +580,9 @@ def run_velocity_executor(cfg: VelocityExecutorConfig) -> int:
             rep=Reporting(log=svc.log, warn=svc.warn, stopping=svc.stop_event),
         )
         setpoints = svc.subscribe(CMD_VELOCITY, ex.on_setpoint)
+        if cfg.guard:
+            svc.subscribe(SCAN, ex.on_scan)  # every sensor of this vehicle, on its own side
+        svc.queryable(DKB_PARAMS, ex.dkb_params)
         svc.set_stats(lambda: ex.stats(setpoints.counters()))
         svc.every(cfg.stream_hz, ex.stream, name="stream")
         svc.every(cfg.state_hz, ex.publish_state, name="state")

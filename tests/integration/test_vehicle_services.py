@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from dkb_common.core.field import DEFAULT_COVERAGE_RAD
 from dkb_common.sim.world import load_world
 from dkb_common.wire import topology
 from dkb_common.wire.messages import (
@@ -33,7 +34,7 @@ from dkb_common.wire.messages import (
     decode,
     encode,
 )
-from dkb_common.wire.status import ExecutorStats, ServiceStats, VehicleSimStats
+from dkb_common.wire.status import BoundaryStats, ExecutorStats, ServiceStats, VehicleSimStats
 from dkb_common.wire.topology import CLOCK, CMD_VELOCITY, SCAN, SIM_TRUTH, STATE
 from services.launch import free_port
 from services.runtime import publisher_qos
@@ -174,8 +175,14 @@ def sync_clock(session: zenoh.Session) -> tuple[int, int]:
 
 
 @contextmanager
-def running_rig(harness: Harness, flavour: str) -> Iterator[Rig]:
-    """vehicle_sim and velocity_executor as processes of `harness`, their messages collected."""
+def running_rig(harness: Harness, flavour: str, **executor_keys: Any) -> Iterator[Rig]:
+    """vehicle_sim and velocity_executor as processes of `harness`, their messages collected.
+
+    The guard is off unless `executor_keys` turn it on: these rigs test the MAVLink plumbing,
+    with no laser to make the scans the guard needs.
+    """
+    executor_keys.setdefault("guard", False)
+    executor_keys.setdefault("sonar", [{"sensor_id": SONAR_ID, "mavlink_id": 0, "orientation": 4}])
     rig = Rig(flavour=flavour, harness=harness)
     subs: list[Any] = []
     try:
@@ -207,7 +214,7 @@ def running_rig(harness: Harness, flavour: str) -> Iterator[Rig]:
             max_age_ms=300,
             arm=True,
             link_timeout_ms=1500,
-            sonar=[{"sensor_id": SONAR_ID, "mavlink_id": 0, "orientation": 4}],
+            **executor_keys,
         ))
         harness.wait_alive(["vehicle_sim", "velocity_executor"])
         rig.offset_ns, _ = sync_clock(harness.session)
@@ -456,3 +463,119 @@ def test_vehicle_sim_bad_world_exits_2(
     assert len(lines) == 1, out.stderr
     assert str(cfg) in lines[0] and str(world) in lines[0] and problem in lines[0]
     assert "Traceback" not in out.stderr and out.stdout == ""
+
+
+# --------------------------------------------------------------------------- the onboard guard
+
+LASER_ANGLES = np.radians(np.arange(-135.0, 135.25, 0.25))
+WALL_M = 0.7  # ahead; with d_sf 0.6, d_th 1.0, v_max 0.5 the admissible speed is 0.05 m/s
+ADMISSIBLE_M_S = 0.5 * (WALL_M - 0.6) / 1.0
+
+
+class WallLaser:
+    """Publishes a 270-degree laser scan of a flat wall WALL_M ahead on scan/laser at 35 Hz,
+    stamped on the vehicle clock (as the sensor publisher does)."""
+
+    def __init__(self, rig: Rig) -> None:
+        self.rig = rig
+        self.pub = rig.session.declare_publisher(
+            topology.key(SCAN, FLEET, VEHICLE, sensor="laser"), **publisher_qos(SCAN))
+        c = np.cos(LASER_ANGLES)
+        self.ranges = np.where(c > 1e-3, WALL_M / np.maximum(c, 1e-3), 30.0).astype(np.float32)
+        self.stopped = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        seq = 0
+        while not self.stopped.wait(1 / 35):
+            self.pub.put(encode(RangeScan(
+                source="test/sensor_publisher", seq=seq, stamp_ns=self.rig.vehicle_now_ns(),
+                sensor_id="laser", angle_min_rad=float(LASER_ANGLES[0]),
+                angle_increment_rad=math.radians(0.25), ranges_m=self.ranges,
+                range_max_m=29.0, coverage_rad=DEFAULT_COVERAGE_RAD,
+                mount_offset_m=np.zeros(3), mount_rotation=np.eye(3))))
+            seq += 1
+
+    def stop(self) -> None:
+        self.stopped.set()
+        self.thread.join(timeout=2.0)
+        self.pub.undeclare()  # type: ignore[no-untyped-call]
+
+
+@pytest.mark.parametrize("guard", [True, False], ids=["guard on", "guard off"])
+def test_guard_limits_a_setpoint_towards_a_wall(
+    harness: Harness, streamers: list[Streamer], guard: bool
+) -> None:
+    """A laser scan shows a wall 0.7 m ahead and the set point is 0.5 m/s forward: with the
+    guard the autopilot is commanded at most the admissible 0.05 m/s; without it, 0.5."""
+    # no sonar: the laser is the guard's only scan, so a fresh scan age means the laser's
+    with running_rig(harness, "ardupilot", guard=guard, sonar=[]) as rig:
+        rig.wait(rig.engaged, "engaged")
+        laser = WallLaser(rig)
+        try:
+            if guard:
+                harness.wait_status("velocity_executor", lambda st: isinstance(
+                    st.stats, ExecutorStats) and st.stats.guard_scan_age_ms is not None,
+                    "a fresh laser scan in the guard")
+            n0 = len(rig.truths)
+            s = Streamer(rig, (0.5, 0.0, 0.0))
+            streamers.append(s)
+
+            def speeds() -> list[float]:
+                with rig.cond:
+                    return [float(np.linalg.norm(t.cmd_velocity_world_m_s))
+                            for t in list(rig.truths)[n0:]]
+
+            # 0.5 s of commanded motion (the ramp at 2 m/s^2 takes 0.25 s to 0.5 m/s)
+            rig.wait(lambda: sum(v > 0.0 for v in speeds()) >= 50, "50 commanded truths")
+            s.stop()
+            top = max(speeds())
+            st = rig.ex()
+        finally:
+            laser.stop()
+    print(f"\nguard {'on' if guard else 'off'}: largest commanded speed {top:.4f} m/s "
+          f"(admissible {ADMISSIBLE_M_S:.3f}); cuts {st.guard_cuts}, mean "
+          f"{st.guard_cut_mean_m_s:.3f}, max {st.guard_cut_max_m_s:.3f} m/s")
+    if guard:
+        assert top <= ADMISSIBLE_M_S + 1e-3
+        assert st.guard and st.guard_cuts > 0
+        assert st.guard_cut_max_m_s == pytest.approx(0.5 - ADMISSIBLE_M_S, abs=1e-3)
+    else:
+        assert top == pytest.approx(0.5, abs=1e-6)
+        assert not st.guard and st.guard_cuts == 0
+
+
+def test_boundary_checks_the_dkb_table_against_the_executor(harness: Harness) -> None:
+    """The boundary asks the executor's `dkb_params`: with different [dkb] tables it names each
+    differing key with both values, counts it and publishes nothing; without an executor the
+    check is pending."""
+    harness.start("boundary", harness.config(dkb={"d_sf_m": 0.6}), name="boundary")
+    harness.wait_alive(["boundary"])
+    harness.wait_status("boundary", lambda s: isinstance(s.stats, BoundaryStats)
+                        and s.stats.params_check == "pending" and s.stats.skipped > 0,
+                        "the check pending, nothing to publish")
+    with running_rig(harness, "ardupilot", dkb={"d_sf_m": 0.8, "d_th_m": 1.5}):
+        def differs(s: Any) -> bool:
+            b = s.stats
+            return isinstance(b, BoundaryStats) and b.params_check == "different"
+
+        got = harness.wait_status("boundary", differs, "the [dkb] check to find a difference")
+        b = got.stats
+        assert isinstance(b, BoundaryStats) and b.params_mismatches >= 1
+        assert b.params_differences == ("d_sf_m: boundary 0.6, executor 0.8; "
+                                        "d_th_m: boundary 1.0, executor 1.5")
+        # the sonar's scans and the clock would let it publish: the check holds it back
+        blocked = "[dkb] differs from the velocity executor's"
+        got = harness.wait_status("boundary", lambda s: isinstance(s.stats, BoundaryStats)
+                                  and s.stats.last_skip == blocked, "a skip for the check")
+        assert isinstance(got.stats, BoundaryStats)
+        first = got.stats
+        later = harness.wait_status(
+            "boundary", lambda s: isinstance(s.stats, BoundaryStats)
+            and s.stats.skipped >= first.skipped + 20, "20 more skipped publish slots")
+        assert isinstance(later.stats, BoundaryStats)
+        assert later.stats.published == first.published
+        assert later.stats.params_check == "different"
+    log = harness.launcher.procs["boundary"].log_tail(200)
+    assert "d_sf_m: boundary 0.6, executor 0.8" in log, log

@@ -227,12 +227,12 @@ def test_each_identity_puts_only_its_keys(where: tuple[str, str], expected: set[
     assert keys == {f"dkb/lab/v1/{k}" for k in expected}
 
 
-CLOCK_STATUS = {"dkb/lab/v1/clock", "dkb/lab/v1/status/**"}
+CLOCK_STATUS = {"dkb/lab/v1/clock", "dkb/lab/v1/dkb_params", "dkb/lab/v1/status/**"}
 
 
 @pytest.mark.parametrize("path", SECURE, ids=lambda p: p.name)
 def test_vehicle_serves_clock_and_base_queries_it(path: Path) -> None:
-    """The base station queries only clock and status; the vehicle answers them, queries
+    """The base station queries only clock, dkb_params and status; the vehicle answers them, queries
     nothing of the base and is sent the set points."""
     acl = _get(zenoh.Config.from_file(str(path)), "access_control")
     assert _allowed(acl, "base.lab.dkb", "query", "ingress") == CLOCK_STATUS

@@ -22,7 +22,9 @@ from dkb_common.core.deadman import (
     admit,
     judge,
     limit_rise,
+    limit_speed,
     over_limit,
+    rise_cap_m_s,
     safe_output,
     setpoint_from_msg,
     tick,
@@ -219,3 +221,52 @@ def test_limit_rise_only_scales_down(last: Vec3, new: Vec3, dt_s: float, a_max: 
     if n > 0:
         s = o / n
         assert all(abs(out[i] - s * new[i]) <= 1e-9 for i in range(3))
+
+
+W = 20 * MS  # the window: one stream period at 50 Hz
+
+
+@pytest.mark.parametrize(
+    ("sent", "now_ms", "want"),
+    [
+        ([], 100, 0.0),  # nothing sent yet: the first output is zero
+        ([(80, 0.0)], 100, 0.04),  # one period after a zero: a_max * 20 ms
+        ([(95, 0.0)], 100, 0.01),  # 5 ms after: a_max * 5 ms
+        ([(0, 0.2)], 100, 0.24),  # a late send rises by one window's worth, not 100 ms's
+        ([(60, 0.0), (80, 0.04), (95, 0.07)], 100, 0.08),  # one window back: 0.04 + 0.04
+        ([(75, 0.1), (95, 0.1)], 100, 0.11),  # the last send binds
+        ([(85, 0.3)], 100, 0.04),  # nothing sent a window back: from rest
+    ],
+)
+def test_rise_cap(sent: list[tuple[int, float]], now_ms: int, want: float) -> None:
+    """The cap: a_max * dt above the last send (dt at most a window) and a_max * window above
+    the speed that was out a window ago; a_max 2 m/s^2."""
+    hist = [(t * MS, s) for t, s in sent]
+    assert rise_cap_m_s(hist, now_ms * MS, 2.0, W) == pytest.approx(want)
+    assert rise_cap_m_s(hist, now_ms * MS, 0.0, W) == math.inf
+
+
+@given(st.lists(st.tuples(st.integers(1, 30), st.floats(0.0, 3.0)), min_size=1, max_size=60))
+def test_rise_cap_bounds_every_window(steps: list[tuple[int, float]]) -> None:
+    """However the sends are spaced (1-30 ms) and whatever they ask, the speed that goes out
+    rises by at most a_max * window within any window (the autopilot's view: a step function
+    of the sends)."""
+    a_max, t = 2.0, 0
+    sent: list[tuple[int, float]] = []
+    for gap_ms, want in steps:
+        t += gap_ms * MS
+        out = limit_speed((want, 0.0, 0.0), rise_cap_m_s(sent, t, a_max, W))
+        sent.append((t, out[0]))
+    values = [0.0] + [s for _, s in sent]  # at rest before the first send
+    times = [-10**12] + [t for t, _ in sent]
+    for k in range(1, len(values)):
+        for j in range(1, k + 1):  # the value held just before send j, to send k
+            if times[k] - times[j] < W:
+                assert values[k] - values[j - 1] <= a_max * W / 1e9 + 1e-9
+
+
+def test_rise_cap_after_a_cut() -> None:
+    """A cut inside the window counts: the speed may rise only a_max * window above it."""
+    hist = [(0, 0.3), (15 * MS, 0.0), (25 * MS, 0.02)]
+    assert rise_cap_m_s(hist, 30 * MS, 2.0, W) == pytest.approx(0.03)  # 0.02 + 2 * 5 ms
+    assert rise_cap_m_s(hist, 40 * MS, 2.0, W) == pytest.approx(0.04)  # 0 + 2 * 20 ms

@@ -29,6 +29,7 @@ def test_required_topics_declared() -> None:
         "status": m.ServiceStatus,
         "svc": None,
         "clock": m.ClockSyncReply,
+        "dkb_params": m.Boundary,
         "sim/truth": m.SimTruth,
         "sim/eyes": m.SimTruth,
     }
@@ -149,6 +150,7 @@ def test_kinds() -> None:
     kinds = {n: tp.kind for n, tp in t.TOPICS.items()}
     assert kinds.pop("status") is t.Kind.QUERYABLE
     assert kinds.pop("clock") is t.Kind.QUERYABLE
+    assert kinds.pop("dkb_params") is t.Kind.QUERYABLE
     assert kinds.pop("svc") is t.Kind.LIVELINESS
     assert set(kinds.values()) == {t.Kind.PUBSUB}
 

@@ -110,6 +110,7 @@ class Rig:
 def make_rig(flavour: Flavour, *, initial_mode: str | None = None, initial_armed: bool = False,
              **cfg_keys: Any) -> Rig:
     clock = FakeClock(0)
+    cfg_keys.setdefault("guard", False)  # the guard's own tests: test_velocity_executor_guard
     cfg = VelocityExecutorConfig(
         identity=IDENTITY,
         flavour=cfg_keys.pop("config_flavour", flavour),
