@@ -6,6 +6,10 @@ strict projection), xi_ref (eq. 6, the god-object) and why it failed safe, if it
 safe means the empty field with unobserved bearings blocked: nothing is observed, every bearing
 is blocked, so v_ref = 0 and xi_ref = 0.
 
+Limits that follow the delay (docs/boundary.md): while flying, v_max is shrunk to
+`delay_limited_v_max` of the age the data will have when the vehicle acts on the set point
+(`applied_age_ms`), for both v_ref and xi_ref, so the pilot feels the slower boundary.
+
 Nothing here reads a clock or keeps hidden state: ages are arguments (`StepInput.at` makes them
 from stamps), and the caller holds the `FailSafeHistory` and replaces it with what
 `note_reason` returns.
@@ -67,6 +71,11 @@ class StepParams:
     state_stale_ms: float  # the state topic's limit
     device_stale_ms: float  # no device sample this long: the force counts as unknown
     startup_syncs: int  # clock exchanges before the estimate is trusted
+    # limits that follow the delay: the distance covered during the data's age at the vehicle
+    # stays within this (None: v_max as the boundary gives it)
+    delay_margin_m: float | None = None
+    tracking_lag_ms: float = 0.0  # the vehicle's velocity lag, counted in that age
+    setpoint_hold_ms: float = 0.0  # a set point stays in effect this long at most (stream period)
     no_boundary_params: DKBParams = dataclasses.field(init=False)
 
     def __post_init__(self) -> None:
@@ -76,6 +85,13 @@ class StepParams:
                 raise ValueError(f"{name}: must be finite and > 0, got {v!r}")
         if self.startup_syncs < 1:
             raise ValueError(f"startup_syncs: must be >= 1, got {self.startup_syncs!r}")
+        m = self.delay_margin_m
+        if m is not None and not (math.isfinite(m) and m > 0.0):
+            raise ValueError(f"delay_margin_m: must be finite and > 0, got {m!r}")
+        for name in ("tracking_lag_ms", "setpoint_hold_ms"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"{name}: must be finite and >= 0, got {v!r}")
         object.__setattr__(
             self, "no_boundary_params", replace(NO_BOUNDARY_PARAMS, k1=self.k1, k2=self.k2)
         )
@@ -89,10 +105,12 @@ class HeldBoundary:
     params: DKBParams
     rx_ns: int  # local clock: when it arrived
     newest_scan_ns: int  # vehicle clock: the newest scan it was made from
+    oldest_scan_ns: int | None = None  # vehicle clock: the oldest one (None: the newest)
     fail_params: DKBParams = dataclasses.field(init=False)  # params, unobserved blocked
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "fail_params", replace(self.params, unobserved="blocked"))
+        object.__setattr__(self, "fail_params", replace(
+            self.params, unobserved="blocked", unobserved_up_m_s=None))
 
 
 def prepare_boundary(msg: Boundary, rx_ns: int, *, k1: float, k2: float) -> HeldBoundary:
@@ -104,7 +122,9 @@ def prepare_boundary(msg: Boundary, rx_ns: int, *, k1: float, k2: float) -> Held
     f.constraints(v_max=params.v_max, d_sf=params.d_sf, d_th=params.d_th,
                   window_rad=params.minima_window_rad)
     newest = max((s for _, s in msg.scan_stamps), default=0)
-    return HeldBoundary(field=f, params=params, rx_ns=rx_ns, newest_scan_ns=newest)
+    oldest = min((s for _, s in msg.scan_stamps), default=0)
+    return HeldBoundary(field=f, params=params, rx_ns=rx_ns, newest_scan_ns=newest,
+                        oldest_scan_ns=oldest)
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -120,6 +140,9 @@ class StepInput:
     state_age_ms: float | None  # the state's stamp, on the vehicle clock
     clock_syncs: int  # clock exchanges so far
     clock_uncertainty_ms: float | None  # the estimate's; None: no estimate yet
+    # its oldest scan, on the vehicle clock (None: no boundary or no estimate)
+    oldest_scan_age_ms: float | None = None
+    downlink_ms: float = 0.0  # base -> vehicle: half the clock exchanges' round trip
 
     @classmethod
     def at(
@@ -133,6 +156,7 @@ class StepInput:
         state_stamp_ns: int | None,
         estimate: OffsetEstimate | None,
         clock_syncs: int,
+        rtt_ms: float = 0.0,
     ) -> StepInput:
         """The ages at local time now_ns of inputs given with their stamps."""
         now_v = None if estimate is None else estimate.to_remote_ns(now_ns)
@@ -148,6 +172,9 @@ class StepInput:
                 (now_v - state_stamp_ns) / 1e6),
             clock_syncs=clock_syncs,
             clock_uncertainty_ms=None if estimate is None else estimate.uncertainty_ns / 1e6,
+            oldest_scan_age_ms=None if boundary is None or now_v is None else (
+                (now_v - _first_ns(boundary.oldest_scan_ns, boundary.newest_scan_ns)) / 1e6),
+            downlink_ms=rtt_ms / 2.0,
         )
 
 
@@ -184,17 +211,51 @@ class StepOutput:
     force_n: FloatArray  # the force used: the device's while fresh, else zero
     active: bool  # a live boundary limits the set point (never while failing safe)
     fail: FailReason | None  # None: flying
+    v_max_m_s: float | None = None  # the v_max in use while flying (None: failing safe)
+    age_ms: float | None = None  # the data's age at the vehicle it followed (None: limit off)
 
 
-def setpoint_due(now_ns: int, *, next_periodic_ns: int, last_sent_ns: int | None,
+def applied_age_ms(*, scan_age_ms: float, clock_uncertainty_ms: float, downlink_ms: float,
+                   setpoint_hold_ms: float, tracking_lag_ms: float) -> float:
+    """The age of the data when the vehicle has acted on a set point made now: the oldest
+    fused scan's age (plus the clock estimate's uncertainty, which it may be off by), the
+    downlink, the longest a set point stays in effect, and the vehicle's tracking lag."""
+    parts = (("scan_age_ms", scan_age_ms), ("clock_uncertainty_ms", clock_uncertainty_ms),
+             ("downlink_ms", downlink_ms), ("setpoint_hold_ms", setpoint_hold_ms),
+             ("tracking_lag_ms", tracking_lag_ms))
+    for name, v in parts:
+        if not math.isfinite(v):
+            raise ValueError(f"{name}: must be finite, got {v!r}")
+    # a scan stamped slightly ahead (within the clock's uncertainty) has age 0, not less
+    return sum(max(0.0, v) for _, v in parts)
+
+
+def delay_limited_v_max(v_max_m_s: float, *, age_ms: float, margin_m: float) -> float:
+    """v_max shrunk so that the distance covered during `age_ms` stays within `margin_m`:
+    min(v_max, margin / age)."""
+    if not (math.isfinite(v_max_m_s) and v_max_m_s > 0.0):
+        raise ValueError(f"v_max_m_s: must be finite and > 0, got {v_max_m_s!r}")
+    if not (math.isfinite(age_ms) and age_ms >= 0.0):
+        raise ValueError(f"age_ms: must be finite and >= 0, got {age_ms!r}")
+    if not (math.isfinite(margin_m) and margin_m > 0.0):
+        raise ValueError(f"margin_m: must be finite and > 0, got {margin_m!r}")
+    if age_ms * v_max_m_s <= margin_m * 1e3:
+        return v_max_m_s
+    return margin_m * 1e3 / age_ms
+
+
+def setpoint_due(now_ns: int, *, next_periodic_ns: int, last_change_ns: int | None,
                  last_sent_v: npt.ArrayLike | None, v_ref: npt.ArrayLike, threshold_m_s: float,
                  min_interval_ns: int) -> tuple[bool, bool]:
     """Whether a set point leaves now: (due, on_change). Due on the steady stream's grid, or
     as soon as v_ref has moved more than `threshold_m_s` from the last one sent, at most one
-    per `min_interval_ns` (a push reaches the vehicle within a tick, not a stream period)."""
+    such per `min_interval_ns` after the last sent on change (`last_change_ns`; None: none
+    yet). A stream set point does not hold one back, so a push reaches the vehicle within a
+    tick, not a stream period; nothing goes on change before the first set point."""
     if now_ns >= next_periodic_ns:
         return True, False
-    if last_sent_ns is None or last_sent_v is None or now_ns - last_sent_ns < min_interval_ns:
+    if last_sent_v is None or (last_change_ns is not None
+                               and now_ns - last_change_ns < min_interval_ns):
         return False, False
     moved = float(np.linalg.norm(np.asarray(v_ref, dtype=np.float64)
                                  - np.asarray(last_sent_v, dtype=np.float64)))
@@ -222,13 +283,35 @@ def step(inp: StepInput, params: StepParams) -> StepOutput:
              and inp.device_age_ms <= params.device_stale_ms)
     force = inp.force_n if fresh and inp.force_n is not None else ZERO3
     v_body = inp.velocity_body_m_s if inp.velocity_body_m_s is not None else ZERO3
-    v_ref = command_velocity(force, fld, dkb)  # eq. 7 / projection onto C
-    xi_ref = servo_reference(v_body, fld, dkb)  # eq. 6 / god-object
+    v_max: float | None = None
+    age: float | None = None
+    if reason is None:
+        v_max = dkb.v_max
+        if params.delay_margin_m is not None:
+            age = applied_age_ms(
+                scan_age_ms=_first(inp.oldest_scan_age_ms, inp.scans_age_ms),
+                clock_uncertainty_ms=inp.clock_uncertainty_ms or 0.0,
+                downlink_ms=inp.downlink_ms, setpoint_hold_ms=params.setpoint_hold_ms,
+                tracking_lag_ms=params.tracking_lag_ms)
+            v_max = delay_limited_v_max(dkb.v_max, age_ms=age, margin_m=params.delay_margin_m)
+    # the whole boundary shrinks with v_max (the ball and every b_j), its prepared constraints
+    # kept; the same limit for the servo reference, so the pilot feels it
+    shrunk = v_max if v_max is not None and v_max < dkb.v_max else None
+    v_ref = command_velocity(force, fld, dkb, v_max_m_s=shrunk)  # eq. 7 / projection onto C
+    xi_ref = servo_reference(v_body, fld, dkb, v_max_m_s=shrunk)  # eq. 6 / god-object
     u2 = float(force @ force) * params.k1 * params.k1
     # a fail-safe hold is not the boundary at work, whatever the pilot pushes
     active = reason is None and math.sqrt(float(v_ref @ v_ref)) < math.sqrt(u2) - ACTIVE_TOL_M_S
     return StepOutput(v_ref_m_s=v_ref, xi_ref_m=xi_ref, xi_free_m=params.k2 * v_body,
-                      force_n=force, active=active, fail=reason)
+                      force_n=force, active=active, fail=reason, v_max_m_s=v_max, age_ms=age)
+
+
+def _first(a: float | None, b: float | None) -> float:
+    """a, else b (flying, the scan ages exist)."""
+    if a is not None:
+        return a
+    assert b is not None
+    return b
 
 
 def _vec3(value: npt.ArrayLike, what: str) -> FloatArray:
@@ -306,3 +389,7 @@ def fail_safe_line(change: Change, was: FailReason | None, now: FailReason | Non
     if change is Change.CLEARED and was not in (None, FailReason.STARTING):
         return f"fail safe cleared (was: {was})"
     return None
+
+
+def _first_ns(a: int | None, b: int) -> int:
+    return b if a is None else a

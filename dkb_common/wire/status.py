@@ -35,6 +35,7 @@ _OPT_MS = Optional(Float(0.0, 1e12))
 _TEXT = Str(max_len=1024)
 _OPT_SIGNED_MS = Optional(Float(-1e12, 1e12))
 _OPT_PPM = Optional(Float(-1e6, 1e6))
+_OPT_M_S = Optional(Float(0.0, 1e3))
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -189,6 +190,9 @@ class LaserSimStats(ServiceStats):
 
 
 
+_GUARD_M_S = Float(0.0, 1e3)
+
+
 @dataclass(frozen=True, kw_only=True, eq=False)
 class ExecutorStats(ServiceStats):
     """velocity_executor: set points in, the stream to the autopilot, the link, engaging, sonars."""
@@ -221,6 +225,16 @@ class ExecutorStats(ServiceStats):
     sonar_published: int = field(metadata=spec(_COUNT))
     sonar_unmapped: int = field(metadata=spec(_COUNT))  # DISTANCE_SENSOR of no [[sonar]]
     sonar_unsupported: int = field(metadata=spec(_COUNT))  # orientation or beam width unusable
+    # the onboard guard (configured on/off): outputs it slowed, their mean and largest cut of
+    # the speed, outputs blocked (zero) for want of a fresh scan, the age of the oldest scan it
+    # judged the last output by (None: no fresh scan)
+    guard: bool = field(default=False, metadata=spec(Bool()))
+    guard_cuts: int = field(default=0, metadata=spec(_COUNT))
+    guard_cut_mean_m_s: float = field(default=0.0, metadata=spec(_GUARD_M_S))
+    guard_cut_max_m_s: float = field(default=0.0, metadata=spec(_GUARD_M_S))
+    guard_blocked: int = field(default=0, metadata=spec(_COUNT))
+    guard_scan_age_ms: float | None = field(default=None, metadata=spec(_OPT_MS))
+    guard_scans_unusable: int = field(default=0, metadata=spec(_COUNT))
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -279,6 +293,14 @@ class JoystickStats(ServiceStats):
     boundary_seq: int | None = field(metadata=spec(Optional(_COUNT)))  # None: none yet
     boundary_segments: int | None = field(metadata=spec(Optional(_COUNT)))
     boundary_compensation_ms: float | None = field(metadata=spec(_OPT_MS))
+    # limits that follow the delay: configured; the v_max in use at the last tick and the
+    # lowest since start (None: failing safe, or not flown yet); the data's age at the vehicle
+    # it followed, now and the largest since start (None: limit off or not flown yet)
+    delay_limit: bool = field(default=False, metadata=spec(Bool()))
+    v_max_m_s: float | None = field(default=None, metadata=spec(_OPT_M_S))
+    v_max_min_m_s: float | None = field(default=None, metadata=spec(_OPT_M_S))
+    delay_age_ms: float | None = field(default=None, metadata=spec(_OPT_MS))
+    delay_age_max_ms: float | None = field(default=None, metadata=spec(_OPT_MS))
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -300,6 +322,13 @@ class BoundaryStats(ServiceStats):
     compensation_ms: float | None = field(metadata=spec(_OPT_MS))
     extra_latency_ms: float = field(metadata=spec(_MS))  # the expected delay to the vehicle
     errors: int = field(metadata=spec(_COUNT))  # publishing attempts that raised
+    # the start check of the [dkb] table against the executor's (`dkb_params`): pending (no
+    # answer yet; the boundary flies), agreed, or different (nothing is published); answers
+    # that differed, and the keys that differed in the last one with both values
+    params_check: str = field(default="pending",
+                              metadata=spec(Str(choices=("pending", "agreed", "different"))))
+    params_mismatches: int = field(default=0, metadata=spec(_COUNT))
+    params_differences: str = field(default="", metadata=spec(_TEXT))
 
 
 _LINK_STATE = Str(choices=("up", "outage", "bad"))

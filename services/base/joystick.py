@@ -17,6 +17,11 @@ RangeField.empty() with unobserved bearings blocked: v_ref = 0 and xi_ref = 0, a
 points say `boundary_active=False` (a hold is not the boundary limiting). The reason is logged
 when a hold begins and when it clears, each change of reason within a hold (rate-limited) in
 between, and shown in the status (`JoystickStats.fail_safe`, "" when flying).
+
+Limits that follow the delay (`delay_limit`, on by default): v_max shrinks so that the distance
+covered during the data's age at the vehicle (oldest fused scan, clock uncertainty, half the
+clock exchanges' round trip, one set-point period, `tracking_lag_ms`) stays within
+`delay_margin_m` (docs/boundary.md); the status shows the v_max in use and that age.
 """
 
 from __future__ import annotations
@@ -100,9 +105,13 @@ class JoystickConfig(ServiceConfig):
     device: DeviceConfig
     clock_sync_period_s: float = 0.2
     # besides the steady cmd/velocity stream: a set point as soon as v_ref has moved this much
-    # since the last one sent, at most this often (0 turns it off)
+    # since the last one sent, those on change at most this often (0 turns it off)
     on_change_threshold_m_s: float = 0.01
     on_change_max_hz: float = 250.0
+    # limits that follow the delay: v_max <= delay_margin_m / (the data's age at the vehicle)
+    delay_limit: bool = True
+    delay_margin_m: float = 0.1
+    tracking_lag_ms: float = 250.0  # the vehicle's velocity time constant (vehicle_sim tau_s)
 
     def __post_init__(self) -> None:
         for name in ("k1", "k2"):
@@ -125,6 +134,10 @@ class JoystickConfig(ServiceConfig):
                      <= self.loop_hz)):
             raise ValueError(f"on_change_max_hz: {self.on_change_max_hz!r} not 0 or in "
                              f"[{SETPOINT_HZ:g}, loop_hz]")
+        if not (math.isfinite(self.delay_margin_m) and 0.0 < self.delay_margin_m <= 10.0):
+            raise ValueError(f"delay_margin_m: {self.delay_margin_m!r} not in (0, 10]")
+        if not (math.isfinite(self.tracking_lag_ms) and 0.0 <= self.tracking_lag_ms <= 10_000.0):
+            raise ValueError(f"tracking_lag_ms: {self.tracking_lag_ms!r} not in [0, 10000]")
 
     def step_params(self) -> StepParams:
         return StepParams(
@@ -135,6 +148,9 @@ class JoystickConfig(ServiceConfig):
             state_stale_ms=STATE.stale_ms(),
             device_stale_ms=self.device.stale_ms,
             startup_syncs=STARTUP_SYNCS,
+            delay_margin_m=self.delay_margin_m if self.delay_limit else None,
+            tracking_lag_ms=self.tracking_lag_ms,
+            setpoint_hold_ms=1e3 / SETPOINT_HZ,
         )
 
 
@@ -172,7 +188,8 @@ class JoystickNode:
         self._hp_period_ns = round(1e9 / cfg.haptic_hz)
         self._next_sp_ns = 0
         self._next_hp_ns = 0
-        self._last_sp: tuple[int, FloatArray] | None = None  # when, and the v_ref sent
+        self._last_v: FloatArray | None = None  # the v_ref last sent
+        self._last_change_ns: int | None = None  # when the last one on change was sent
         self._on_change = 0  # set points sent on change, between the stream's
         self._min_change_ns = (round(1e9 / cfg.on_change_max_hz) if cfg.on_change_max_hz > 0
                                else None)
@@ -182,6 +199,8 @@ class JoystickNode:
         self._withheld = 0  # set-point periods before the vehicle clock was known
         self._tick_us: tuple[float, float, float] | None = None  # p50, p99, max
         self._sp_rate = RateMeter()
+        self._age_max_ms: float | None = None  # flying, since start
+        self._v_max_min: float | None = None
         self.cmd_out = svc.publisher(CMD_VELOCITY)
         self.haptic_out = svc.publisher(HAPTIC)
         self.state_in = svc.subscribe_latest(STATE)
@@ -222,6 +241,7 @@ class JoystickNode:
             state_stamp_ns=state.stamp_ns if state is not None else None,
             estimate=vc.estimate,
             clock_syncs=vc.syncs,
+            rtt_ms=vc.rtt_ns() / 1e6,
         ), self.params)
         applied = self.device.command(out.xi_ref_m)
         self._last = _Tick(
@@ -229,12 +249,17 @@ class JoystickNode:
             xi_applied=applied, current=None if out.fail is not None else cur, state=state,
         )
         self._note(out, now)
+        if out.age_ms is not None:
+            self._age_max_ms = max(out.age_ms, self._age_max_ms or 0.0)
+        if out.v_max_m_s is not None:
+            self._v_max_min = min(out.v_max_m_s, self._v_max_min or math.inf)
         due, changed = self._setpoint_due(now, out)
         if due:
             if not changed:
                 self._next_sp_ns = max(self._next_sp_ns + self._sp_period_ns, now)
             if self._publish_setpoint(now) and changed:
                 self._on_change += 1
+                self._last_change_ns = now
         if now >= self._next_hp_ns:
             self._next_hp_ns = max(self._next_hp_ns + self._hp_period_ns, now)
             self._publish_haptic(now)
@@ -263,10 +288,8 @@ class JoystickNode:
     def _setpoint_due(self, now: int, out: StepOutput) -> tuple[bool, bool]:
         if self._min_change_ns is None:
             return now >= self._next_sp_ns, False
-        last = self._last_sp
         return setpoint_due(now, next_periodic_ns=self._next_sp_ns,
-                            last_sent_ns=None if last is None else last[0],
-                            last_sent_v=None if last is None else last[1],
+                            last_change_ns=self._last_change_ns, last_sent_v=self._last_v,
                             v_ref=out.v_ref_m_s, threshold_m_s=self.cfg.on_change_threshold_m_s,
                             min_interval_ns=self._min_change_ns)
 
@@ -300,7 +323,7 @@ class JoystickNode:
         )
         self.cmd_out.put(msg)
         self._sp_rate.mark(now)
-        self._last_sp = (now, np.array(msg.velocity_body_m_s, dtype=np.float64))
+        self._last_v = np.array(msg.velocity_body_m_s, dtype=np.float64)
         return True
 
     def _publish_haptic(self, now: int) -> None:
@@ -324,6 +347,7 @@ class JoystickNode:
         tick_us = self._tick_us
         dev = self.device.counters()
         cur = self._current
+        out = self._last.out
         return JoystickStats(
             fail_safe=h.current.value if h.current is not None else "",
             fail_safe_episodes=h.episodes,
@@ -346,6 +370,11 @@ class JoystickNode:
             boundary_seq=cur.msg.seq if cur is not None else None,
             boundary_segments=len(cur.msg.segments) if cur is not None else None,
             boundary_compensation_ms=cur.msg.compensation_s * 1e3 if cur is not None else None,
+            delay_limit=self.cfg.delay_limit,
+            v_max_m_s=out.v_max_m_s if out is not None else None,
+            v_max_min_m_s=self._v_max_min,
+            delay_age_ms=out.age_ms if out is not None else None,
+            delay_age_max_ms=self._age_max_ms,
         )
 
     def run(self) -> int:

@@ -55,6 +55,7 @@ class VehicleClock:
         self.truth = truth
         self.error_max_ns: int | None = None  # largest |error| once ready
         self._rtts_ns: deque[int] = deque(maxlen=RTT_WINDOW)
+        self._rtt_median_ns: float | None = None  # of _rtts_ns, kept by the clock loop
         self._last_ns: int | None = None
         svc.every(SYNC_POLL_HZ, self._tick, name="clock")
 
@@ -64,8 +65,10 @@ class VehicleClock:
         return self.estimate is not None and self.syncs >= STARTUP_SYNCS
 
     def rtt_ns(self) -> float:
-        if self._rtts_ns:
-            return float(statistics.median(self._rtts_ns))
+        """The median round trip of the last exchanges (cheap: the joystick's tick reads it)."""
+        med = self._rtt_median_ns
+        if med is not None:
+            return med
         est = self.estimate
         return float(est.rtt_ns) if est is not None else 0.0
 
@@ -100,6 +103,7 @@ class VehicleClock:
         if self.svc.sync_clock(self.estimator, timeout_s=SYNC_TIMEOUT_S):
             self.syncs += 1
             self._rtts_ns.append(clock.now_ns() - t0)
+            self._rtt_median_ns = float(statistics.median(self._rtts_ns))
         now = clock.now_ns()
         self.estimate = self.estimator.estimate(now)
         self._note_error(now)

@@ -150,6 +150,7 @@ class Vehicle:
 class Rig:
     vehicle: Vehicle
     launcher: Launcher
+    router: Router
 
     def wait(self, pred: Callable[[], bool], what: str, timeout_s: float = TIMEOUT_S) -> None:
         """Wait, woken by every set point or boundary that arrives, until pred() holds."""
@@ -198,7 +199,8 @@ def _configs(router: Router, haptic_port: int) -> dict[str, dict[str, Any]]:
     return {
         "boundary": service_config(router, dkb={"v_max_m_s": V_MAX, "d_sf_m": D_SF,
                                                 "d_th_m": D_TH}),
-        "joystick": service_config(router, k1=K1, k2=0.1, device={
+        # eq. 5 as the boundary gives it (test_the_limit_follows_the_delay has the limit on)
+        "joystick": service_config(router, k1=K1, k2=0.1, delay_limit=False, device={
             "kind": "udp", "host": "127.0.0.1", "port": haptic_port}),
         "haptic_sim": service_config(router, port=haptic_port, pilot="constant",
                                      pilot_params={"force_n": [PUSH_N, 0.0, 0.0]}),
@@ -218,7 +220,7 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
             for name in SERVICES:
                 h.start(name, configs[name])
             h.wait_alive(SERVICES)
-            yield Rig(vehicle, h.launcher)
+            yield Rig(vehicle, h.launcher, h.router)
         finally:
             vehicle.stop()
             vehicle.svc.close()
@@ -468,6 +470,55 @@ def test_garbage_is_counted_and_nothing_crashes(rig: Rig) -> None:
     assert _js(j).boundary_rejected >= 1  # the empty Boundary decoded but was refused
     rig.check_alive()
     _limited_setpoints(rig)  # still flying on the wall's boundary
+
+
+def test_the_limit_follows_the_delay(rig: Rig) -> None:
+    """With the delay limit on, a second joystick's set points at the wall stay within eq. 5
+    with v_max <= margin / (tracking lag + set-point period), and its status shows the v_max
+    in use and the age it followed."""
+    _limited_setpoints(rig)
+    margin_m, lag_ms, hold_ms = 0.1, 250.0, 1e3 / CMD_VELOCITY.hz()
+    v_max_top = margin_m / ((lag_ms + hold_ms) / 1e3)  # the age is at least lag + hold
+    port = free_port("udp")
+    names = {"haptic_sim": "haptic_delay", "joystick": "joystick_delay"}
+    cfgs = _configs(rig.router, port)
+    configs = {
+        "haptic_sim": {**cfgs["haptic_sim"], "identity": {
+            **cfgs["haptic_sim"]["identity"], "name": names["haptic_sim"]}},
+        "joystick": {**cfgs["joystick"], "delay_limit": True, "delay_margin_m": margin_m,
+                     "tracking_lag_ms": lag_ms, "identity": {
+                         **cfgs["joystick"]["identity"], "name": names["joystick"]}},
+    }
+    source = f"{VEHICLE}/{names['joystick']}"
+    try:
+        for service, name in names.items():
+            rig.launcher.start(service, configs[service], name=name)
+        t0 = time.monotonic_ns()
+
+        def mine() -> list[VelocitySetpoint]:
+            return [m for _, m in rig.setpoints_since(t0) if m.source == source]
+
+        rig.wait(lambda: sum(m.boundary_active for m in mine()) >= 50,
+                 "a second of the delay-limited joystick's set points")
+        st = rig.wait_status(names["joystick"], lambda s: isinstance(s.stats, JoystickStats)
+                             and s.stats.v_max_m_s is not None, "the v_max in use")
+    finally:
+        for name in names.values():
+            rig.launcher.stop(name)
+    js = st.stats
+    assert isinstance(js, JoystickStats)
+    flying = [m for m in mine() if m.boundary_active]
+    vx = np.array([m.velocity_body_m_s[0] for m in flying])
+    print(f"\ndelay limit: v_max {js.v_max_m_s:.3f} m/s (lowest {js.v_max_min_m_s:.3f}) at "
+          f"age {js.delay_age_ms:.1f} ms (largest {js.delay_age_max_ms:.1f}); v_x "
+          f"{vx.min():.4f}..{vx.max():.4f} m/s against {BOUND_M_S:.3f} without it")
+    assert js.delay_limit and js.delay_age_ms is not None and js.v_max_m_s is not None
+    assert js.delay_age_ms >= lag_ms + hold_ms
+    assert js.v_max_m_s == pytest.approx(margin_m / (js.delay_age_ms / 1e3))
+    assert js.v_max_min_m_s is not None and js.v_max_min_m_s <= js.v_max_m_s <= v_max_top
+    assert js.delay_age_max_ms is not None and js.delay_age_max_ms >= js.delay_age_ms
+    assert vx.max() <= v_max_top * (WALL_M - D_SF) / D_TH + 1e-6  # below BOUND_M_S
+    assert vx.min() > 0.0  # slower, not stopped
 
 
 def test_no_set_point_before_the_vehicle_clock_is_known(harness: Harness) -> None:

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import deque
 from typing import Any
 
 import numpy as np
 import pytest
 
+from dkb_common.core.dkb_math import command_velocity, servo_reference
 from dkb_common.core.field import RangeField
 from dkb_common.core.joystick_step import (
     NO_BOUNDARY_PARAMS,
@@ -18,6 +20,8 @@ from dkb_common.core.joystick_step import (
     HeldBoundary,
     StepInput,
     StepParams,
+    applied_age_ms,
+    delay_limited_v_max,
     fail_reason,
     fail_safe_line,
     fail_safe_text,
@@ -133,22 +137,25 @@ MS = 1_000_000
 
 
 @pytest.mark.parametrize(
-    ("now_ms", "last_ms", "last_v", "v", "want"),
+    ("now_ms", "change_ms", "last_v", "v", "want"),
     [
-        (20, 0, [0.0, 0, 0], [0.0, 0, 0], (True, False)),  # the stream's grid (every 20 ms)
-        (25, 20, [0.0, 0, 0], [0.0, 0, 0], (False, False)),  # nothing moved
-        (25, 20, [0.0, 0, 0], [0.005, 0, 0], (False, False)),  # moved less than 0.01 m/s
-        (25, 20, [0.0, 0, 0], [0.02, 0, 0], (True, True)),  # moved: at once, between the grid
-        (22, 20, [0.0, 0, 0], [0.30, 0, 0], (False, False)),  # at most one per 4 ms
+        (20, None, [0.0, 0, 0], [0.0, 0, 0], (True, False)),  # the stream's grid (every 20 ms)
+        (25, None, [0.0, 0, 0], [0.0, 0, 0], (False, False)),  # nothing moved
+        (25, None, [0.0, 0, 0], [0.005, 0, 0], (False, False)),  # moved less than 0.01 m/s
+        (25, None, [0.0, 0, 0], [0.02, 0, 0], (True, True)),  # moved: at once, between the grid
+        (22, 20, [0.0, 0, 0], [0.30, 0, 0], (False, False)),  # at most one per 4 ms on change
         (24, 20, [0.3, 0, 0], [0.0, 0, 0], (True, True)),  # a cut to zero goes out too
+        # a stream set point just sent (last_v) does not hold back a change: at once
+        (21, 2, [0.0, 0, 0], [0.30, 0, 0], (True, True)),
         (25, None, None, [0.3, 0, 0], (False, False)),  # nothing sent yet: wait for the grid
     ],
 )
-def test_setpoint_due(now_ms: int, last_ms: int | None, last_v: list[float] | None,
+def test_setpoint_due(now_ms: int, change_ms: int | None, last_v: list[float] | None,
                       v: list[float], want: tuple[bool, bool]) -> None:
-    """A set point leaves on the 50 Hz grid, or when v_ref moved > 0.01 m/s, rate-limited."""
+    """A set point leaves on the 50 Hz grid, or when v_ref moved > 0.01 m/s, those on change
+    at most one per 4 ms."""
     got = setpoint_due(now_ms * MS, next_periodic_ns=40 * MS if now_ms != 20 else 20 * MS,
-                       last_sent_ns=None if last_ms is None else last_ms * MS,
+                       last_change_ns=None if change_ms is None else change_ms * MS,
                        last_sent_v=last_v, v_ref=v, threshold_m_s=0.01,
                        min_interval_ns=4 * MS)
     assert got == want
@@ -297,3 +304,173 @@ def test_step_params_are_checked() -> None:
         dataclasses.replace(P, device_stale_ms=0.0)
     with pytest.raises(ValueError, match="startup_syncs"):
         dataclasses.replace(P, startup_syncs=0)
+    with pytest.raises(ValueError, match="delay_margin_m"):
+        dataclasses.replace(P, delay_margin_m=0.0)
+    with pytest.raises(ValueError, match="tracking_lag_ms"):
+        dataclasses.replace(P, tracking_lag_ms=-1.0)
+
+
+# --------------------------------------------------------------- limits that follow the delay
+
+DELAYED = dataclasses.replace(P, delay_margin_m=0.1, tracking_lag_ms=250.0, setpoint_hold_ms=20.0)
+
+
+@pytest.mark.parametrize(
+    ("parts", "want_ms"),
+    [
+        ((50.0, 1.0, 0.3, 20.0, 250.0), 321.3),  # every part adds
+        ((-2.0, 1.0, 0.3, 20.0, 250.0), 271.3),  # a scan stamped just ahead counts as 0
+        ((0.0, 0.0, 0.0, 0.0, 0.0), 0.0),
+    ],
+)
+def test_applied_age(parts: tuple[float, ...], want_ms: float) -> None:
+    """The age at the vehicle sums scan age, clock uncertainty, downlink, hold and lag."""
+    scan, unc, down, hold, lag = parts
+    got = applied_age_ms(scan_age_ms=scan, clock_uncertainty_ms=unc, downlink_ms=down,
+                         setpoint_hold_ms=hold, tracking_lag_ms=lag)
+    assert got == pytest.approx(want_ms)
+
+
+def test_applied_age_refuses_a_non_finite_part() -> None:
+    """A NaN or infinite part is refused, naming it."""
+    with pytest.raises(ValueError, match="downlink_ms"):
+        applied_age_ms(scan_age_ms=1.0, clock_uncertainty_ms=0.0, downlink_ms=math.nan,
+                       setpoint_hold_ms=0.0, tracking_lag_ms=0.0)
+
+
+@pytest.mark.parametrize(
+    ("v_max", "age_ms", "margin_m", "want"),
+    [
+        (0.5, 0.0, 0.1, 0.5),  # no age: v_max
+        (0.5, 200.0, 0.1, 0.5),  # 0.5 m/s * 0.2 s = 0.1 m: just fits
+        (0.5, 400.0, 0.1, 0.25),  # 0.1 m in 0.4 s
+        (0.5, 1000.0, 0.1, 0.1),
+        (0.5, 1000.0, 0.05, 0.05),
+        (2.0, 321.3, 0.1, 0.1 / 0.3213),
+    ],
+)
+def test_delay_limited_v_max(v_max: float, age_ms: float, margin_m: float, want: float) -> None:
+    """min(v_max, margin / age): the distance covered during the age fits in the margin."""
+    got = delay_limited_v_max(v_max, age_ms=age_ms, margin_m=margin_m)
+    assert got == pytest.approx(want)
+    assert got * age_ms / 1e3 <= margin_m + 1e-12
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"v_max_m_s": 0.0, "age_ms": 1.0, "margin_m": 0.1}, "v_max_m_s"),
+        ({"v_max_m_s": 0.5, "age_ms": -1.0, "margin_m": 0.1}, "age_ms"),
+        ({"v_max_m_s": 0.5, "age_ms": math.inf, "margin_m": 0.1}, "age_ms"),
+        ({"v_max_m_s": 0.5, "age_ms": 1.0, "margin_m": 0.0}, "margin_m"),
+    ],
+)
+def test_delay_limited_v_max_refuses_bad_input(kwargs: dict[str, float], name: str) -> None:
+    """Bad input is refused, naming the argument."""
+    with pytest.raises(ValueError, match=name):
+        delay_limited_v_max(**kwargs)
+
+
+FREE_PARAMS = DKBParams(k1=K1, k2=K2, v_max=0.5, d_sf=0.6, d_th=1.0, unobserved="free")
+
+
+@pytest.mark.parametrize(
+    ("params", "distance_m", "force", "velocity"),
+    [
+        (WALL_PARAMS, 1.0, [4.0, 0.0, 0.0], [0.3, 0.0, 0.0]),  # riding the wall's bound
+        (WALL_PARAMS, 3.0, [4.0, 1.0, 0.0], [0.45, 0.0, 0.0]),  # free space ahead: the norm cap
+        (WALL_PARAMS, 1.3, [3.0, 3.0, 0.0], [0.2, -0.3, 0.0]),  # oblique: sliding along it
+        (dataclasses.replace(WALL_PARAMS, mode="paper"), 1.2, [4.0, 2.0, 0.0], [0.4, 0, 0]),
+        (FREE_PARAMS, 1.0, [-4.0, 2.0, 1.0], [-0.4, 0.1, 0.0]),
+    ],
+)
+def test_step_follows_the_delay_with_v_max_shrunk(
+    params: DKBParams, distance_m: float, force: list[float], velocity: list[float]
+) -> None:
+    """With the limit on, v_ref and xi_ref are what the boundary gives with v_max shrunk to
+    margin / age (the same field, its prepared constraints kept), for set point and servo."""
+    held = HeldBoundary(field=wall_field(distance_m), params=params, rx_ns=0, newest_scan_ns=0)
+    i = inp(boundary=held, force_n=np.array(force), velocity_body_m_s=np.array(velocity),
+            scans_age_ms=50.0, oldest_scan_age_ms=80.0, clock_uncertainty_ms=1.0,
+            downlink_ms=0.3)
+    out = step(i, DELAYED)
+    age_ms = 80.0 + 1.0 + 0.3 + 20.0 + 250.0
+    assert out.age_ms == pytest.approx(age_ms)
+    assert out.v_max_m_s == pytest.approx(0.1 / (age_ms / 1e3))
+    shrunk = dataclasses.replace(params, v_max=out.v_max_m_s)
+    fresh = wall_field(distance_m)  # a field never prepared with the shrunk v_max before
+    np.testing.assert_allclose(out.v_ref_m_s, command_velocity(force, fresh, shrunk), atol=1e-9)
+    np.testing.assert_allclose(out.xi_ref_m, servo_reference(velocity, fresh, shrunk), atol=1e-9)
+    assert float(np.linalg.norm(out.v_ref_m_s)) * age_ms / 1e3 <= 0.1 + 1e-9
+    assert float(np.linalg.norm(out.xi_ref_m)) <= K2 * out.v_max_m_s + 1e-9
+
+
+def test_step_without_the_delay_limit_keeps_v_max() -> None:
+    """The limit off (the sweep's comparison), v_max is the boundary's whatever the age."""
+    out = step(inp(scans_age_ms=150.0, downlink_ms=100.0), P)
+    assert out.v_max_m_s == 0.5 and out.age_ms is None
+    np.testing.assert_allclose(out.v_ref_m_s, [BOUND_M_S, 0.0, 0.0], atol=1e-9)
+
+
+def test_step_short_age_keeps_v_max() -> None:
+    """An age short enough for v_max to fit the margin leaves the set point as it was."""
+    fast = dataclasses.replace(DELAYED, tracking_lag_ms=10.0, setpoint_hold_ms=0.0)
+    out = step(inp(scans_age_ms=20.0), fast)
+    assert out.v_max_m_s == 0.5 and out.age_ms == pytest.approx(31.0)
+    np.testing.assert_allclose(out.v_ref_m_s, [BOUND_M_S, 0.0, 0.0], atol=1e-9)
+
+
+def test_failing_safe_reports_no_v_max() -> None:
+    """A fail-safe hold has no v_max in use and no age followed."""
+    out = step(inp(clock_syncs=0), DELAYED)
+    assert out.v_max_m_s is None and out.age_ms is None
+    np.testing.assert_allclose(out.v_ref_m_s, [0.0, 0.0, 0.0])
+
+
+def test_the_oldest_scan_age_comes_from_the_boundary_stamps() -> None:
+    """prepare_boundary keeps the oldest scan; StepInput.at ages it on the vehicle clock and
+    halves the round trip for the downlink."""
+    msg = Boundary(source="v1/boundary", seq=1, stamp_ns=0, segments=field_to_wire(wall_field()),
+                   params=params_to_wire(WALL_PARAMS),
+                   scan_stamps=(("laser", 90 * MS), ("sonar", 60 * MS)), state_stamp_ns=0,
+                   compensation_s=0.0)
+    held = prepare_boundary(msg, 0, k1=K1, k2=K2)
+    assert (held.newest_scan_ns, held.oldest_scan_ns) == (90 * MS, 60 * MS)
+    est = OffsetEstimate(offset_ns=0, rtt_ns=1 * MS, uncertainty_ns=MS // 2, sample_t4_ns=0,
+                         samples=4, at_ns=0)
+    i = StepInput.at(100 * MS, force_n=None, sample_rx_ns=None, boundary=held,
+                     velocity_body_m_s=None, state_stamp_ns=None, estimate=est, clock_syncs=4,
+                     rtt_ms=0.8)
+    assert i.scans_age_ms == pytest.approx(10.0)
+    assert i.oldest_scan_age_ms == pytest.approx(40.0)
+    assert i.downlink_ms == pytest.approx(0.4)
+
+
+def _closed_loop_min_clearance(*, delay_s: float, tau_s: float, margin_m: float | None) -> float:
+    """Head-on approach at full push to a wall seen through a pure delay, the vehicle's velocity
+    a first-order lag of the set point; eq. 5 (strict and paper agree head-on) with d_th 0.3 m
+    and v_max shrunk to margin / (delay + tau). Returns the smallest distance to the wall."""
+    dt = 1e-3
+    v_max = 0.5 if margin_m is None else delay_limited_v_max(
+        0.5, age_ms=(delay_s + tau_s) * 1e3, margin_m=margin_m)
+    params = dataclasses.replace(WALL_PARAMS, v_max=v_max, d_th=0.3)
+    measured = deque([3.0] * (round(delay_s / dt) + 1))  # the range as measured, oldest first
+    x, v, low = 3.0, 0.0, 3.0
+    for _ in range(round(20.0 / dt)):
+        v_ref = max(0.0, params.speed_limit(measured.popleft()))  # toward the wall
+        v += (v_ref - v) * dt / tau_s
+        x -= v * dt
+        measured.append(x)
+        low = min(low, x)
+    return low
+
+
+@pytest.mark.parametrize("delay_s", [0.05, 0.2, 0.5])
+def test_clearance_stays_within_the_margin_of_d_sf(delay_s: float) -> None:
+    """Closed loop with delay and tracking lag: v_max shrunk to margin / age keeps the range
+    >= d_sf - margin; with the boundary's v_max alone it falls below at 0.5 s delay."""
+    d_sf, margin = WALL_PARAMS.d_sf, 0.1
+    assert _closed_loop_min_clearance(delay_s=delay_s, tau_s=0.25, margin_m=margin) >= d_sf - margin
+    if delay_s >= 0.5:
+        unlimited = _closed_loop_min_clearance(delay_s=delay_s, tau_s=0.25, margin_m=None)
+        assert unlimited < d_sf - margin

@@ -88,7 +88,8 @@ RECORDS: dict[str, ServiceStats] = {
         stream_sent=1217, stream_send_errors=0, holding=False, holds=0, link="ok",
         link_malformed=0, autopilot=None, mode=None, armed=None, engage="waiting for HEARTBEAT",
         mode_accepted=0, arms=0, requests_refused=0, sonar_published=244, sonar_unmapped=0,
-        sonar_unsupported=0),
+        sonar_unsupported=0, guard=True, guard_cuts=31, guard_cut_mean_m_s=0.0734118,
+        guard_cut_max_m_s=0.2, guard_blocked=0, guard_scan_age_ms=12.5, guard_scans_unusable=0),
     "vehicle_sim": VehicleSimStats(
         world="B", flavour="ardupilot", mavlink="udpin:127.0.0.1:38545", mode="GUIDED",
         armed=True, setpoints_accepted=1216, setpoints_rejected=0, rejected_bad_frame=0,
@@ -101,12 +102,14 @@ RECORDS: dict[str, ServiceStats] = {
         setpoints_on_change=12, setpoint_hz=50.0381,
         device_samples=12173, device_bad_datagrams=0, device_old_datagrams=0,
         device_send_errors=0, device_last_error="", boundary_rejected=0, boundary_seq=447,
-        boundary_segments=2, boundary_compensation_ms=50.9314),
+        boundary_segments=2, boundary_compensation_ms=50.9314, delay_limit=True,
+        v_max_m_s=0.34362, v_max_min_m_s=0.31, delay_age_ms=291.0123, delay_age_max_ms=322.5),
     "boundary": BoundaryStats(
         clock=CLOCK, published=448, publish_hz=33.8762, skipped=2, last_skip="no fresh scan",
         sensors=(("laser", 5761605157066), ("sonar", 5761615965587)), left_out="",
         scans_unusable=0, compensate=True, compensation_ms=None, extra_latency_ms=21.0423,
-        errors=0),
+        errors=0, params_check="different", params_mismatches=1,
+        params_differences="d_sf_m: boundary 0.6, executor 0.8"),
 }
 
 
@@ -166,6 +169,11 @@ def test_joystick_stats_text() -> None:
         "    boundary_seq: 447",
         "    boundary_segments: 2",
         "    boundary_compensation_ms: 50.93",
+        "    delay_limit: yes",
+        "    v_max_m_s: 0.3436",
+        "    v_max_min_m_s: 0.31",
+        "    delay_age_ms: 291",
+        "    delay_age_max_ms: 322.5",
     ]
 
 
