@@ -143,18 +143,52 @@ class HostClockConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class RealtimeConfig:
+    """How a service's fast loops (at >= `min_hz`, the 1 kHz ticks) are scheduled.
+
+    `policy` "auto" asks for SCHED_FIFO at `fifo_priority` for each fast loop's thread only,
+    and where that is refused a nice value of `nice`; "fifo" and "nice" ask for one only;
+    "off" leaves the scheduler alone. A refusal is logged once and the loop runs anyway.
+    With `nice_other_threads` (auto, nice) the process's other threads get `nice` too: the
+    tick waits for whichever of them holds the GIL. A fast loop wakes `spin_us` before each
+    deadline and spins the rest.
+    """
+
+    policy: Literal["auto", "fifo", "nice", "off"] = "auto"
+    fifo_priority: int = 10  # low: above every normal thread, below the kernel's own
+    nice: int = -10
+    nice_other_threads: bool = False  # see docs/benchmarks.md: other services share the cores
+    spin_us: float = 50.0
+    min_hz: float = 200.0
+
+    def __post_init__(self) -> None:
+        if self.policy not in ("auto", "fifo", "nice", "off"):
+            raise ValueError(f"policy: {self.policy!r} not one of auto, fifo, nice, off")
+        if not 1 <= self.fifo_priority <= 99:
+            raise ValueError(f"fifo_priority: {self.fifo_priority} not in [1, 99]")
+        if not -20 <= self.nice <= 19:
+            raise ValueError(f"nice: {self.nice} not in [-20, 19]")
+        if not (math.isfinite(self.spin_us) and 0.0 <= self.spin_us <= 1000.0):
+            raise ValueError(f"spin_us: {self.spin_us!r} not in [0, 1000]")
+        if not (math.isfinite(self.min_hz) and self.min_hz > 0):
+            raise ValueError(f"min_hz: {self.min_hz!r} must be finite and > 0")
+
+
+@dataclass(frozen=True, kw_only=True)
 class ServiceConfig:
     """Base of every service's config: identity and session, then the service's own keys.
 
     `[host_clock]` (sim only) makes the service read a simulated host's clock; a base-station
     service given `[vehicle_host_clock]` (sim only: the vehicle side's `[host_clock]`) shows
-    its vehicle clock estimate's error against it in its status.
+    its vehicle clock estimate's error against it in its status. `[realtime]` schedules its
+    fast loops (RealtimeConfig).
     """
 
     identity: ServiceIdentity
     session: SessionConfig = field(default_factory=SessionConfig)
     host_clock: HostClockConfig | None = None
     vehicle_host_clock: HostClockConfig | None = None
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
 
 
 # --------------------------------------------------------------------------- loading

@@ -8,20 +8,34 @@ limited) and the sample dropped. Loops run on their own threads and check `stop_
 
 from __future__ import annotations
 
+import ctypes
+import gc
 import json
 import logging
 import os
 import re
 import signal
+import sys
 import threading
 import traceback
+from array import array
+from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
 from types import FrameType, TracebackType
 from typing import Any, Generic, TypeVar
 
+import numpy as np
 import zenoh
 
-from dkb_common.config import ConfigError, HostClockConfig, ServiceIdentity, SessionConfig
+from dkb_common.config import (
+    ConfigError,
+    HostClockConfig,
+    RealtimeConfig,
+    ServiceIdentity,
+    SessionConfig,
+)
 from dkb_common.core.timesync import OffsetEstimator, make_reply
 from dkb_common.wire import topology
 from dkb_common.wire.messages import (
@@ -344,8 +358,10 @@ class Output(Generic[M]):
 
 
 class Loop:
-    """Calls `fn(now_ns)` at `hz` on the clock's grid; a call that runs past its slot counts
-    as one overrun and the missed ticks are skipped (no burst to catch up)."""
+    """Calls `fn(now_ns)` at `hz` on an absolute grid (deadline k * period from the start); a
+    call that runs past its slot counts as one overrun and the missed ticks are skipped (no
+    burst to catch up). A fast loop (`realtime.min_hz`) asks for a real-time priority for its
+    own thread and meets its deadlines with a short spin (`realtime.spin_us`)."""
 
     def __init__(
         self,
@@ -356,6 +372,8 @@ class Loop:
         stop: threading.Event,
         name: str,
         warn: RateLimitedLog,
+        realtime: RealtimeConfig | None = None,
+        timing_path: Path | None = None,
     ) -> None:
         if not 0.0 < hz <= 100_000.0:
             raise ValueError(f"hz: {hz} not in (0, 100000]")
@@ -367,6 +385,16 @@ class Loop:
         self._stop = stop
         self._warn = warn
         self._rate = RateMeter()
+        rt = realtime or RealtimeConfig()
+        self.fast = hz >= rt.min_hz
+        self._realtime = rt if self.fast else None
+        self._spin_ns = round(rt.spin_us * 1e3) if self.fast else 0
+        self._timing_path = timing_path
+        self._late: deque[int] = deque(maxlen=TIMING_WINDOW)  # start - deadline, ns
+        self._dur: deque[int] = deque(maxlen=TIMING_WINDOW)  # fn's run time, ns
+        self._record: tuple[array[int], array[int], array[int]] | None = (
+            (array("q"), array("q"), array("q")) if timing_path is not None else None)
+        self.priority = "normal"  # what the scheduler granted this loop's thread
         self.ticks = 0
         self.overruns = 0
         self.errors = 0
@@ -384,10 +412,23 @@ class Loop:
             errors=self.errors,
         )
 
+    def timing(self) -> LoopTiming | None:
+        """Start lateness and run time over the last TIMING_WINDOW ticks (None before one)."""
+        late, dur = list(self._late), list(self._dur)
+        if not late or not dur:
+            return None
+        lp, dp = _percentiles_us(late), _percentiles_us(dur)
+        return LoopTiming(late_us_p50=lp[0], late_us_p99=lp[1], late_us_max=lp[2],
+                          tick_us_p50=dp[0], tick_us_p99=dp[1], tick_us_max=dp[2],
+                          priority=self.priority)
+
     def run(self) -> None:
-        next_ns = self._clock.now_ns()
+        if self._realtime is not None:
+            self.priority = set_thread_priority(self._realtime, self.name, log)
+        clock, period, spin = self._clock, self.period_ns, self._spin_ns
+        next_ns = clock.now_ns()
         while not self._stop.is_set():
-            now = self._clock.now_ns()
+            now = clock.now_ns()
             self._rate.mark(now)
             self.ticks += 1
             try:
@@ -397,14 +438,126 @@ class Loop:
                 self._warn.warning(
                     f"loop:{self.name}",
                     f"loop {self.name} failed:\n{traceback.format_exc()}",
-                    self._clock.now_ns(),
+                    clock.now_ns(),
                 )
-            next_ns += self.period_ns
-            after = self._clock.now_ns()
+            after = clock.now_ns()
+            self._late.append(now - next_ns)
+            self._dur.append(after - now)
+            if self._record is not None:
+                for a, v in zip(self._record, (now, now - next_ns, after - now), strict=True):
+                    a.append(v)
+            next_ns += period
             if after > next_ns:
                 self.overruns += 1
-                next_ns += ((after - next_ns) // self.period_ns + 1) * self.period_ns
-            self._clock.wait_until_ns(next_ns, self._stop)
+                next_ns += ((after - next_ns) // period + 1) * period
+            clock.wait_until_ns(next_ns, self._stop, spin)
+        self._write_timing()
+
+    def _write_timing(self) -> None:
+        """The whole run's per-tick record as .npz (only with a timing path)."""
+        if self._record is None or self._timing_path is None:
+            return
+        start, late, dur = (np.frombuffer(a, dtype=np.int64) for a in self._record)
+        try:
+            np.savez(self._timing_path, start_ns=start, late_ns=late, tick_ns=dur,
+                     period_ns=np.int64(self.period_ns), overruns=np.int64(self.overruns))
+        except OSError as e:
+            log.warning("loop %s: cannot write %s: %s", self.name, self._timing_path, e)
+
+
+TIMING_WINDOW = 1000  # ticks in the lateness and run-time percentiles
+# env: a directory each loop writes its whole run's per-tick timing to (bench/bench_loop.py)
+TIMING_DIR_ENV = "DKB_LOOP_TIMING_DIR"
+# the GIL's switch interval in a process with a fast loop: a thread that holds the GIL (a
+# Zenoh callback decoding a message) hands it to the waiting tick within this (default 5 ms)
+FAST_SWITCH_INTERVAL_S = 0.0002
+PR_SET_TIMERSLACK = 29
+TIMER_SLACK_NS = 1000  # a fast loop's sleeps end within this of their time (default 50 us)
+
+
+@dataclass(frozen=True, kw_only=True)
+class LoopTiming:
+    """A loop's recent timing: start lateness against its grid and the call's run time."""
+
+    late_us_p50: float
+    late_us_p99: float
+    late_us_max: float
+    tick_us_p50: float
+    tick_us_p99: float
+    tick_us_max: float
+    priority: str
+
+
+def _percentiles_us(values_ns: list[int]) -> tuple[float, float, float]:
+    a = np.asarray(values_ns, dtype=np.float64) / 1e3
+    return float(np.percentile(a, 50)), float(np.percentile(a, 99)), float(a.max())
+
+
+def _set_timer_slack(slack_ns: int) -> None:
+    """This thread's timer slack (Linux prctl; nothing elsewhere or where refused)."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(slack_ns), 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
+def set_thread_priority(rt: RealtimeConfig, name: str, logger: logging.Logger) -> str:
+    """Ask for the calling thread's real-time priority as `rt` says; what was granted.
+
+    Only this thread: SCHED_FIFO on Linux acts per thread, and the process's other threads
+    (Zenoh's callbacks, status) keep normal priority. A refusal is one log line, no error.
+    """
+    _set_timer_slack(TIMER_SLACK_NS)
+    if rt.policy == "off":
+        return "normal"
+    refused: list[str] = []
+    if rt.policy in ("auto", "fifo"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt.fifo_priority))
+            logger.info("loop %s: SCHED_FIFO priority %d for its thread", name, rt.fifo_priority)
+            return f"fifo {rt.fifo_priority}"
+        except (OSError, AttributeError) as e:
+            refused.append(f"SCHED_FIFO {rt.fifo_priority} refused ({_os_reason(e)})")
+    if rt.policy in ("auto", "nice"):
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), rt.nice)
+            granted = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+            logger.info("loop %s: %snice %d for its thread", name,
+                        "; ".join(refused) + "; " if refused else "", granted)
+            return f"nice {granted}"
+        except (OSError, AttributeError) as e:
+            refused.append(f"nice {rt.nice} refused ({_os_reason(e)})")
+    logger.info("loop %s: %s; running at normal priority (realtime.policy %s)", name,
+                "; ".join(refused), rt.policy)
+    return "normal"
+
+
+def nice_threads(nice: int, logger: logging.Logger) -> int:
+    """Give every thread of this process (Zenoh's, the callbacks') the nice value `nice`;
+    how many took it. A thread holding the GIL the tick waits for is then less often
+    preempted by other processes; CFS still shares by weight, and these threads only use
+    what their work needs. Threads made later inherit it from their maker."""
+    done, reason = 0, ""
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError as e:
+        tids, reason = [], _os_reason(e)
+    for tid in tids:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+            done += 1
+        except OSError as e:  # EACCES without CAP_SYS_NICE, ESRCH for a thread that ended
+            reason = _os_reason(e)
+    if done:
+        logger.info("nice %d for %d threads of this process", nice, done)
+    else:
+        logger.info("nice %d refused (%s); threads at normal priority", nice, reason or "none")
+    return done
+
+
+def _os_reason(e: BaseException) -> str:
+    return e.strerror if isinstance(e, OSError) and e.strerror else str(e)
 
 
 # --------------------------------------------------------------------------- service
@@ -431,9 +584,12 @@ class Service:
         clock: Clock | None = None,
         session: zenoh.Session | None = None,
         host_clock: HostClockConfig | None = None,
+        realtime: RealtimeConfig | None = None,
     ) -> None:
-        """`clock` (tests) wins; else the simulated host's `host_clock`; else MONOTONIC."""
+        """`clock` (tests) wins; else the simulated host's `host_clock`; else MONOTONIC.
+        `realtime` schedules the fast loops (default: RealtimeConfig())."""
         self.identity = identity
+        self.realtime = realtime or RealtimeConfig()
         self.session_config = session_config
         self.clock: Clock = clock or service_clock(host_clock)
         self.stop_event = threading.Event()
@@ -617,13 +773,18 @@ class Service:
 
     def every(self, hz: float, fn: Callable[[int], None], name: str | None = None) -> Loop:
         """Run `fn(now_ns)` at `hz` once `run()` starts."""
+        name = name or f"loop{len(self._loops)}"
+        timing_dir = os.environ.get(TIMING_DIR_ENV)
         loop = Loop(
             hz,
             fn,
             clock=self.clock,
             stop=self.stop_event,
-            name=name or f"loop{len(self._loops)}",
+            name=name,
             warn=self.warn,
+            realtime=self.realtime,
+            timing_path=(Path(timing_dir) / f"{self.identity.name}.{name}.npz"
+                         if timing_dir else None),
         )
         self._loops.append(loop)
         return loop
@@ -675,8 +836,17 @@ class Service:
             Worker(f"{self.identity.name}:{lp.name}", lp.run, self.stop_event)
             for lp in self._loops
         ]
+        switch_s = sys.getswitchinterval()
+        if any(lp.fast for lp in self._loops) and self.realtime.policy != "off":
+            sys.setswitchinterval(FAST_SWITCH_INTERVAL_S)
+            if self.realtime.nice_other_threads and self.realtime.policy in ("auto", "nice"):
+                nice_threads(self.realtime.nice, self.log)
         try:
             self.start()
+            if any(lp.fast for lp in self._loops):
+                # what exists now (modules, worlds, numpy) lives as long as the process: out
+                # of the collector's way, a full collection takes microseconds, not ~6-9 ms
+                gc.freeze()
             for w in workers:
                 w.start()
             while not self.stop_event.wait(0.5):
@@ -688,6 +858,7 @@ class Service:
             self.close()
             for signum, handler in old.items():
                 signal.signal(signum, handler)
+            sys.setswitchinterval(switch_s)
         return 0
 
     def close(self) -> None:

@@ -76,6 +76,15 @@ def _vec3(value: ArrayLike, what: str) -> FloatArray:
     return arr
 
 
+def _floats3(value: ArrayLike, what: str) -> list[float]:
+    """`value` as 3 finite floats; a float64 3-vector skips numpy's checks (the 1 kHz path)."""
+    if isinstance(value, np.ndarray) and value.shape == (3,) and value.dtype == np.float64:
+        out: list[float] = value.tolist()
+        if math.isfinite(out[0] + out[1] + out[2]):  # a nan or inf anywhere makes it so
+            return out
+    return _vec3(value, what).tolist()  # type: ignore[no-any-return]
+
+
 def _zeros() -> FloatArray:
     return np.zeros(3)
 
@@ -120,8 +129,8 @@ def step(
     if not (math.isfinite(dt_s) and dt_s > 0):
         raise ValueError(f"dt_s must be finite and > 0, got {dt_s!r}")
     ws = params.workspace_m
-    ref = _vec3(xi_ref_m, "xi_ref_m").tolist()
-    f_d = _vec3(pilot_force_n, "pilot_force_n").tolist()
+    ref = _floats3(xi_ref_m, "xi_ref_m")
+    f_d = _floats3(pilot_force_n, "pilot_force_n")
     k_s, b_s = params.servo_stiffness_n_m, params.servo_damping_n_s_m
     k_h, b_h, tau_h = params.hand_stiffness_n_m, params.hand_damping_n_s_m, params.hand_force_tau_s
     fmax, m = params.max_servo_force_n, params.mass_kg
@@ -150,7 +159,22 @@ def step(
             elif x < -lim:
                 x, v = -lim, max(v, 0.0)
         pos[k], vel[k], hand[k], f_meas[k], f_servo[k] = x, v, xh, f_m, f_sv
-    return JoystickState(t_s=state.t_s + dt_s, pos_m=np.array(pos), vel_m_s=np.array(vel),
-                         hand_pos_m=np.array(hand), force_meas_n=np.array(f_meas),
-                         servo_force_n=np.array(f_servo))
+    return _checked_state(state.t_s + dt_s, pos, vel, hand, f_meas, f_servo)
+
+
+_STATE_FIELDS = ("pos_m", "vel_m_s", "hand_pos_m", "force_meas_n", "servo_force_n")
+
+
+def _checked_state(t_s: float, *vectors: list[float]) -> JoystickState:
+    """A JoystickState from plain floats, checked with math.isfinite (numpy's checks in
+    __post_init__ cost more than the step itself at 1 kHz)."""
+    if not math.isfinite(t_s):
+        raise ValueError(f"t_s must be finite, got {t_s!r}")
+    out = object.__new__(JoystickState)
+    object.__setattr__(out, "t_s", t_s)
+    for name, vec in zip(_STATE_FIELDS, vectors, strict=True):
+        if not math.isfinite(vec[0] + vec[1] + vec[2]):
+            raise ValueError(f"{name} must be 3 finite numbers, got {vec!r}")
+        object.__setattr__(out, name, np.array(vec))
+    return out
 

@@ -1,5 +1,12 @@
 """The one `Clock` type: monotonic nanoseconds and a stoppable wait. Tests pass `FakeClock`;
-a simulated separate host reads a `SkewedClock`."""
+a simulated separate host reads a `SkewedClock`.
+
+A wait sleeps in `time.sleep` (clock_nanosleep on Linux, a few tens of us late) and, with
+`spin_ns`, wakes that long before the deadline and spins the rest (the 1 kHz loops: a
+deadline met to about a microsecond for a few per cent of a core). Waits longer than
+`EVENT_WAIT_NS` sleep on the stop event, so a stop ends them at once; shorter ones end at
+their deadline (at most `EVENT_WAIT_NS` after a stop).
+"""
 
 from __future__ import annotations
 
@@ -9,6 +16,8 @@ import time
 from typing import Protocol
 
 MAX_DRIFT_PPM = 10_000.0  # a simulated host clock's drift limit
+EVENT_WAIT_NS = 5_000_000  # longer waits sleep on the stop event
+EVENT_MARGIN_NS = 2_000_000  # and leave this much to the precise sleep after it
 
 
 class Clock(Protocol):
@@ -16,7 +25,22 @@ class Clock(Protocol):
 
     def now_ns(self) -> int: ...
 
-    def wait_until_ns(self, deadline_ns: int, stop: threading.Event) -> None: ...
+    def wait_until_ns(self, deadline_ns: int, stop: threading.Event, spin_ns: int = 0) -> None:
+        ...
+
+
+def wait_mono_until_ns(deadline_ns: int, stop: threading.Event, spin_ns: int = 0) -> None:
+    """Wait until the monotonic clock reads `deadline_ns`: event, sleep, then spin `spin_ns`."""
+    remaining = deadline_ns - time.monotonic_ns()
+    if remaining > EVENT_WAIT_NS:
+        if stop.wait((remaining - EVENT_MARGIN_NS) / 1e9):
+            return
+        remaining = deadline_ns - time.monotonic_ns()
+    if remaining > spin_ns:
+        time.sleep((remaining - spin_ns) / 1e9)
+    if spin_ns > 0:
+        while time.monotonic_ns() < deadline_ns:
+            pass
 
 
 class MonotonicClock:
@@ -25,10 +49,8 @@ class MonotonicClock:
     def now_ns(self) -> int:
         return time.monotonic_ns()
 
-    def wait_until_ns(self, deadline_ns: int, stop: threading.Event) -> None:
-        remaining = deadline_ns - time.monotonic_ns()
-        if remaining > 0:
-            stop.wait(remaining / 1e9)
+    def wait_until_ns(self, deadline_ns: int, stop: threading.Event, spin_ns: int = 0) -> None:
+        wait_mono_until_ns(deadline_ns, stop, spin_ns)
 
 
 MONOTONIC = MonotonicClock()
@@ -53,7 +75,7 @@ class FakeClock:
         with self._lock:
             self._now = t_ns
 
-    def wait_until_ns(self, deadline_ns: int, stop: threading.Event) -> None:
+    def wait_until_ns(self, deadline_ns: int, stop: threading.Event, spin_ns: int = 0) -> None:
         with self._lock:
             self._now = max(self._now, deadline_ns)
 
@@ -97,10 +119,8 @@ class SkewedClock:
     def now_ns(self) -> int:
         return self.at_mono_ns(time.monotonic_ns())
 
-    def wait_until_ns(self, deadline_ns: int, stop: threading.Event) -> None:
-        remaining = self.mono_at_ns(deadline_ns) - time.monotonic_ns()
-        if remaining > 0:
-            stop.wait(remaining / 1e9)
+    def wait_until_ns(self, deadline_ns: int, stop: threading.Event, spin_ns: int = 0) -> None:
+        wait_mono_until_ns(self.mono_at_ns(deadline_ns), stop, spin_ns)
 
 
 def host_clock(*, offset_s: float, drift_ppm: float, epoch_ns: int) -> Clock:

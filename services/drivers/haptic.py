@@ -107,6 +107,11 @@ def _vec(values: Sequence[float], name: str, limit: float) -> FloatArray:
 
 
 def _check_out(value: npt.ArrayLike, name: str) -> tuple[float, float, float]:
+    if isinstance(value, np.ndarray) and value.shape == (3,) and value.dtype == np.float64:
+        x, y, z = value.tolist()  # the 1 kHz path: no numpy reductions on 3 numbers
+        if math.isfinite(x + y + z):  # a nan or inf anywhere makes the sum so
+            return x, y, z
+        raise ValueError(f"{name}: expected a finite 3-vector, got {value!r}")
     a = np.asarray(value, dtype=np.float64)
     if a.shape != (3,) or not np.all(np.isfinite(a)):
         raise ValueError(f"{name}: expected a finite 3-vector, got {value!r}")
@@ -196,6 +201,7 @@ class UdpHapticDevice(LinkBase):
             raise ValueError(f"workspace_m: expected 3 finite numbers > 0, got {workspace_m!r}")
         self.host, self.port = host, port
         self.workspace_m = ws
+        self._ws: tuple[float, float, float] = (float(ws[0]), float(ws[1]), float(ws[2]))
         self.clock = clock
         self._sock: socket.socket | None = None
         self._latest: HapticSample | None = None
@@ -273,11 +279,10 @@ class UdpHapticDevice(LinkBase):
         if sock is None:
             raise RuntimeError("UdpHapticDevice.command: not open")
         x, y, z = _check_out(servo_ref_m, "servo_ref_m")
-        ws = self.workspace_m
-        applied = np.array(
-            [min(max(x, -ws[0]), ws[0]), min(max(y, -ws[1]), ws[1]), min(max(z, -ws[2]), ws[2])]
-        )
-        data = encode_command(self._seq, self.clock.now_ns(), applied)
+        wx, wy, wz = self._ws
+        r = (min(max(x, -wx), wx), min(max(y, -wy), wy), min(max(z, -wz), wz))
+        applied = np.array(r)
+        data = COMMAND_STRUCT.pack(COMMAND_MAGIC, self._seq, self.clock.now_ns(), *r)
         self._seq = (self._seq + 1) % SEQ_MOD
         try:
             sock.send(data)

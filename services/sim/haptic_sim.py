@@ -231,7 +231,7 @@ class HapticSimNode:
 
 def run_haptic_sim(cfg: HapticSimConfig) -> int:
     with UdpDeviceEndpoint(cfg.host, cfg.port) as endpoint, Service(
-        cfg.identity, cfg.session, host_clock=cfg.host_clock
+        cfg.identity, cfg.session, host_clock=cfg.host_clock, realtime=cfg.realtime
     ) as svc:
         HapticSimNode(cfg, svc, endpoint)
         return svc.run()

@@ -131,3 +131,13 @@ def test_host_checks_its_arguments() -> None:
         dev.read()
     with pytest.raises(RuntimeError, match="not open"):
         dev.command(np.zeros(3))
+
+
+def test_float64_arrays_are_checked_on_the_fast_path() -> None:
+    """A float64 3-vector is encoded as a list is, and a non-finite one is refused."""
+    assert encode_sample(1, 2, np.array([0.01, 0.0, -0.01]), np.array([1.0, 2.0, 3.0])) == \
+        encode_sample(1, 2, [0.01, 0.0, -0.01], [1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match="position_m"):
+        encode_sample(0, 0, np.array([0.0, math.inf, 0.0]), np.zeros(3))
+    with pytest.raises(ValueError, match="servo_ref_m"):
+        encode_command(0, 0, np.array([math.nan, 0.0, 0.0]))

@@ -109,3 +109,28 @@ def test_bad_inputs_and_params_are_rejected() -> None:
         JoystickParams(workspace_m=(0.05, -0.05, 0.05))
     with pytest.raises(ValueError, match="pos_m"):
         JoystickState(pos_m=np.array([0.0, math.inf, 0.0]))
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_float64_arrays_take_the_fast_path_with_the_same_checks(bad: float) -> None:
+    """float64 3-vectors (the 1 kHz path) step exactly as lists do, and non-finite ones
+    are refused naming the argument."""
+    s = initial_state(P)
+    ref, force = [0.01, -0.02, 0.0], [1.5, 0.0, -2.0]
+    a = step(s, np.array(ref), np.array(force), DT, P)
+    b = step(s, ref, force, DT, P)
+    for name in ("pos_m", "vel_m_s", "hand_pos_m", "force_meas_n", "servo_force_n"):
+        assert np.array_equal(getattr(a, name), getattr(b, name))
+        assert getattr(a, name).dtype == np.float64
+    assert a.t_s == b.t_s
+    with pytest.raises(ValueError, match="pilot_force_n"):
+        step(s, np.zeros(3), np.array([0.0, bad, 0.0]), DT, P)
+    with pytest.raises(ValueError, match="xi_ref_m"):
+        step(s, np.array([bad, 0.0, 0.0]), np.zeros(3), DT, P)
+
+
+def test_a_diverging_step_is_refused_naming_the_field() -> None:
+    """A step whose result is not finite raises ValueError, as JoystickState itself does."""
+    s = JoystickState(hand_pos_m=np.array([1e308, 0.0, 0.0]))  # the hand spring overflows
+    with pytest.raises(ValueError, match="must be 3 finite numbers"):
+        step(s, np.zeros(3), np.zeros(3), DT, P)
