@@ -15,6 +15,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "run": ("services.run_cli", "run one dkb service from a TOML config"),
     "status": ("services.status_cli", "list a vehicle's live services and their health"),
     "sim": ("services.sim_cli", "a full simulated teleoperation flight (every service a process)"),
+    "sweep": ("services.sweep_cli", "fly a grid of link delays, losses, outages and protection "
+                                    "switches, one `dkb sim` flight each"),
     "certs": ("services.certs_cli", "a fleet's CA and the certificates of a vehicle and its base"),
 }
 

@@ -21,6 +21,7 @@ commanded zero velocity for HOLD_SEEN_S (the fail-safe has been seen) or the tim
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
 import shutil
@@ -76,6 +77,7 @@ from services.common.clock import MONOTONIC, Clock
 from services.common.lifecycle import Worker
 from services.launch import Launcher, free_ports, router_config, wait_alive
 from services.netns import NetnsPair
+from services.registry import SERVICES as SERVICE_TABLE
 from services.runtime import LOOPBACK_LISTEN, zenoh_config
 from services.secure import SecureSessions, secure_sessions
 from services.sim.sim_clocks import clock_tables
@@ -129,6 +131,9 @@ class FlightConfig:
     vehicle_radius_m: float = 0.3
     tau_s: float = 0.25
     a_max_m_s2: float = 2.0
+    # climb where nothing looks up (the sim vehicle has only a downward rangefinder); None:
+    # the unobserved policy's limit (blocked: no climb)
+    unobserved_up_m_s: float | None = 0.25
     range_noise_m: float = 0.0
     sonar_fov_deg: float = 60.0  # a wide ultrasonic beam (e.g. MaxBotix) behind the vehicle
     head_on_only: bool = False  # scenario A: every attempt straight at the wall
@@ -152,6 +157,11 @@ class FlightConfig:
     secure: bool = False
     # "netns": each side in its own network namespace, on a veth pair (root only)
     hosts: Literal["local", "netns"] = "local"
+    # switches for comparisons (`dkb sweep`): the executor's onboard guard, the boundary's
+    # latency compensation, the joystick's limits that follow the measured delay
+    guard: bool = True
+    compensation: bool = True
+    delay_limit: bool = True
 
     def __post_init__(self) -> None:
         if self.scenario not in ("A", "B"):
@@ -167,6 +177,10 @@ class FlightConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: must be finite and > 0, got {v!r}")
+        up = self.unobserved_up_m_s
+        if up is not None and not (isinstance(up, (int, float)) and math.isfinite(up)
+                                   and 0.0 <= up <= self.v_max_m_s):
+            raise ValueError(f"unobserved_up_m_s: must be in [0, v_max_m_s] or None, got {up!r}")
         if self.head_on_only and self.scenario != "A":
             raise ValueError("head_on_only: only scenario A has attempts at a wall")
         if self.vehicle_radius_m >= self.d_sf_m:
@@ -187,6 +201,13 @@ class FlightConfig:
             raise ValueError("secure: TLS runs over TCP only (link_transport tcp)")
         if self.secure and self.hosts != "local":
             raise ValueError("secure: not with hosts netns (it flies on this host's loopback)")
+        for name, (service, cfg_key) in SWITCHES.items():
+            on = getattr(self, name)
+            if not isinstance(on, bool):
+                raise ValueError(f"{name}: expected true or false, got {on!r}")
+            if not on and cfg_key not in config_keys(service):
+                raise ValueError(f"{name}: cannot be off: {service}'s config has no "
+                                 f"{cfg_key!r}")
         if self.link is not None:
             self.link_profile()  # a missing profile or a bad key stops here
         self.clock_tables()  # an offset or skew out of range stops here
@@ -458,9 +479,28 @@ def service_configs(cfg: FlightConfig, ports: Mapping[str, int],
     return {**links, **{name: {**c, **clocks.get(name, {})} for name, c in services.items()}}
 
 
+# the executor's [[sonar]] entries for what vehicle_sim flies by default: the backward sonar
+# (DISTANCE_SENSOR id 0, YAW_180) and the downward altitude lidar (id 1, PITCH_270)
+SIM_RANGEFINDERS: tuple[dict[str, Any], ...] = (
+    {"sensor_id": "sonar", "mavlink_id": 0, "orientation": 4, "mount_offset_m": [0.0, 0.0, 0.0]},
+    {"sensor_id": "range_down", "mavlink_id": 1, "orientation": 25,
+     "mount_offset_m": [0.0, 0.0, -0.05]},
+)
+
+
+def dkb_table(cfg: FlightConfig) -> dict[str, Any]:
+    """The one [dkb] table of the flight: the boundary's and the executor's guard."""
+    table: dict[str, Any] = {"v_max_m_s": cfg.v_max_m_s, "d_sf_m": cfg.d_sf_m,
+                             "d_th_m": cfg.d_th_m, "mode": cfg.mode}
+    if cfg.unobserved_up_m_s is not None:
+        table["unobserved_up_m_s"] = cfg.unobserved_up_m_s
+    return table
+
+
 def _services(cfg: FlightConfig, ports: Mapping[str, int],
               base: Callable[[str], dict[str, Any]], world_ref: str, pilot: dict[str, Any],
               linked: bool) -> dict[str, dict[str, Any]]:
+    dkb = dkb_table(cfg)
     return {
         "vehicle_sim": {
             **base("vehicle_sim"),
@@ -483,6 +523,9 @@ def _services(cfg: FlightConfig, ports: Mapping[str, int],
             "mavlink_url": f"udpout:127.0.0.1:{ports['mavlink']}",
             "flavour": cfg.flavour,
             "max_accel_m_s2": cfg.a_max_m_s2,  # the simulated vehicle's
+            "sonar": [dict(t) for t in SIM_RANGEFINDERS],
+            "dkb": dkb,
+            **_switch("velocity_executor", "guard", cfg.guard),
         },
         "sensor_publisher": {
             **base("sensor_publisher"),
@@ -497,12 +540,8 @@ def _services(cfg: FlightConfig, ports: Mapping[str, int],
         },
         "boundary": {
             **base("boundary"),
-            "dkb": {
-                "v_max_m_s": cfg.v_max_m_s,
-                "d_sf_m": cfg.d_sf_m,
-                "d_th_m": cfg.d_th_m,
-                "mode": cfg.mode,
-            },
+            "dkb": dkb,
+            **_switch("boundary", "compensate", cfg.compensation),
         },
         "joystick": {
             **base("joystick"),
@@ -512,6 +551,8 @@ def _services(cfg: FlightConfig, ports: Mapping[str, int],
             # longer gaps than a real 1 kHz USB device before failing safe
             "device": {"kind": "udp", "host": "127.0.0.1", "port": ports["haptic"],
                        "stale_ms": 100.0},
+            "tracking_lag_ms": cfg.tau_s * 1e3,  # the simulated vehicle's velocity lag
+            **_switch("joystick", "delay_limit", cfg.delay_limit),
         },
         "haptic_sim": {
             **base("haptic_sim"),
@@ -521,6 +562,24 @@ def _services(cfg: FlightConfig, ports: Mapping[str, int],
             **pilot,
         },
     }
+
+
+def config_keys(service: str) -> frozenset[str]:
+    """The keys a service's config class has (its module imported through the table)."""
+    config_cls, _ = SERVICE_TABLE[service].load()
+    return frozenset(f.name for f in dataclasses.fields(config_cls))
+
+
+# FlightConfig switch -> (service, its config key)
+SWITCHES = {"guard": ("velocity_executor", "guard"),
+            "compensation": ("boundary", "compensate"),
+            "delay_limit": ("joystick", "delay_limit")}
+
+
+def _switch(service: str, key: str, on: bool) -> dict[str, bool]:
+    """`{key: on}` for a service's config; {} when the service has no such key (the switch
+    is then on: FlightConfig refuses it off)."""
+    return {key: on} if key in config_keys(service) else {}
 
 
 PORTS = {"router": "tcp", "mavlink": "udp", "scip": "tcp", "haptic": "udp",

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -155,3 +156,59 @@ def flight_figure(s: Series, cfg: FlightConfig,
     fig.suptitle(f"Scenario {cfg.scenario} ({cfg.mode} mode): $v_{{max}}$={cfg.v_max_m_s}, "
                  f"$d_{{th}}$={cfg.d_th_m}, $d_{{sf}}$={cfg.d_sf_m}", fontsize=10)
     return fig
+
+
+# the settings that a sweep's panels split on (a line per (guard, compensation) in each)
+_SWEEP_PANEL_KEYS = ("profile", "loss_pct", "outage_s", "delay_limit")
+
+
+def plot_sweep(rows: Sequence[Mapping[str, Any]], path: Path) -> None:
+    """Minimum clearance against one-way delay, a line per (guard, compensation) pair, the
+    d_sf line drawn, collisions marked; a panel per other setting that varies."""
+    panels: dict[tuple[Any, ...], list[Mapping[str, Any]]] = {}
+    for r in rows:
+        panels.setdefault(tuple(r[k] for k in _SWEEP_PANEL_KEYS), []).append(r)
+    n = max(len(panels), 1)
+    fig, axes = plt.subplots(n, 1, figsize=(7.0, 3.6 * n), squeeze=False)
+    for ax, (key, group) in zip(axes[:, 0], panels.items() or [((), [])], strict=True):
+        _sweep_panel(ax, group, key if len(panels) > 1 else None)
+    axes[-1, 0].set_xlabel("one-way delay added (ms)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _on(v: Any) -> str:
+    return "on" if v else "off"
+
+
+def _sweep_panel(ax: Axes, rows: Sequence[Mapping[str, Any]],
+                 key: tuple[Any, ...] | None) -> None:
+    lines: dict[tuple[bool, bool], list[Mapping[str, Any]]] = {}
+    for r in rows:
+        lines.setdefault((r["guard"], r["compensation"]), []).append(r)
+    for (guard, comp), pts in sorted(lines.items(), reverse=True):
+        pts = sorted((p for p in pts if p["min_clearance_m"] is not None),
+                     key=lambda p: float(p["delay_ms"]))
+        x = [float(p["delay_ms"]) for p in pts]
+        y = [float(p["min_clearance_m"]) for p in pts]
+        ax.plot(x, y, marker="o", ms=4, ls="-" if guard else "--",
+                label=f"guard {_on(guard)}, compensation {_on(comp)}")
+        hit = [(a, b) for a, b, p in zip(x, y, pts, strict=True) if p["collisions"]]
+        if hit:
+            ax.plot(*zip(*hit, strict=True), "rx", ms=10, mew=2)
+    d_sf = {float(r["d_sf_m"]) for r in rows if r.get("d_sf_m") is not None}
+    for d in d_sf:
+        ax.axhline(d, color="r", lw=1.0, label=f"$d_{{sf}}$ = {d:g} m")
+    radius = {float(r["vehicle_radius_m"]) for r in rows if r.get("vehicle_radius_m")}
+    for d in radius:
+        ax.axhline(d, color="k", lw=0.8, ls=":", label=f"collision (vehicle radius {d:g} m)")
+    if any(r["collisions"] for r in rows if r["min_clearance_m"] is not None):
+        ax.plot([], [], "rx", ms=10, mew=2, label="collision in the flight")
+    if key is not None:
+        ax.set_title(", ".join(f"{k} {_on(v) if isinstance(v, bool) else v}"
+                               for k, v in zip(_SWEEP_PANEL_KEYS, key, strict=True)),
+                     fontsize=9)
+    ax.set_ylabel("min clearance (m)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="lower left", fontsize=7)

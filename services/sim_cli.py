@@ -41,6 +41,13 @@ from services.sim.sim_clocks import clock_report
 from services.status_cli import plain
 
 
+def on_off(text: str) -> bool:
+    """`on` or `off` as a bool, or a usage error naming the value."""
+    if text not in ("on", "off"):
+        raise argparse.ArgumentTypeError(f"expected on or off, got {text!r}")
+    return text == "on"
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", choices=("A", "B"), default="B",
                         help="A: repeated attempts at a wall; B: course through a room (default)")
@@ -89,6 +96,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the laser's own timer (SCIP stamps) at start-up; default 0")
     clocks.add_argument("--laser-clock-skew-ppm", type=finite_float, default=0.0, metavar="P",
                         help="the laser timer's rate error (|P| <= 10000); default 0")
+    switches = parser.add_argument_group("switches (for comparisons, as `dkb sweep` flies them)")
+    switches.add_argument("--guard", type=on_off, default=True, metavar="on|off",
+                          help="the velocity executor's onboard guard (default on)")
+    switches.add_argument("--compensation", type=on_off, default=True, metavar="on|off",
+                          help="the boundary's latency compensation (default on)")
+    switches.add_argument("--delay-limit", dest="delay_limit", type=on_off, default=True,
+                          metavar="on|off",
+                          help="the joystick's limits that follow the measured delay "
+                               "(default on)")
     parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
     parser.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING"])
 
@@ -181,7 +197,8 @@ FLAGS = {"link_set": "--link-set", "link": "--link", "secure": "--secure", "host
          "head_on_only": "--head-on", "duration_s": "--duration", "link_transport":
          "--link-transport", "vehicle_clock_offset_s": "--vehicle-clock-offset-s",
          "vehicle_clock_drift_ppm": "--vehicle-clock-drift-ppm", "laser_clock_offset_ms":
-         "--laser-clock-offset-ms", "laser_clock_skew_ppm": "--laser-clock-skew-ppm"}
+         "--laser-clock-offset-ms", "laser_clock_skew_ppm": "--laser-clock-skew-ppm",
+         "guard": "--guard", "compensation": "--compensation", "delay_limit": "--delay-limit"}
 
 
 def flag_text(message: str) -> str:
@@ -202,6 +219,23 @@ def _setpoints_at_vehicle(statuses: dict[str, ServiceStatus]) -> dict[str, int] 
             "dropped_over_limit": ex.dropped_over_limit, "reordered": ex.setpoints_reordered}
 
 
+GUARD_FIGURES = {"cuts": "guard_cuts", "cut_mean_m_s": "guard_cut_mean_m_s",
+                 "cut_max_m_s": "guard_cut_max_m_s", "blocked": "guard_blocked",
+                 "scans_unusable": "guard_scans_unusable"}
+
+
+def guard_cuts(statuses: dict[str, ServiceStatus]) -> dict[str, Any] | None:
+    """The onboard guard's cuts as the executor last answered: outputs slowed, the mean and
+    largest cut of the speed, outputs held for want of a fresh scan (None: no answer, or an
+    executor without a guard)."""
+    st = statuses.get("velocity_executor")
+    ex = st.stats if st is not None else None
+    if not isinstance(ex, ExecutorStats) or not hasattr(ex, "guard_cuts"):
+        return None
+    return {"on": getattr(ex, "guard", None),
+            **{k: getattr(ex, attr, None) for k, attr in GUARD_FIGURES.items()}}
+
+
 def report(result: FlightResult) -> dict[str, Any]:
     """The flight's figures from its record."""
     cfg = result.config
@@ -219,6 +253,9 @@ def report(result: FlightResult) -> dict[str, Any]:
         "flavour": cfg.flavour,
         "hosts": cfg.hosts,
         "secure": cfg.secure,
+        # what the flight flew with (--guard, --compensation, --delay-limit)
+        "switches": {"guard": cfg.guard, "compensation": cfg.compensation,
+                     "delay_limit": cfg.delay_limit},
         **summarize(s, d_sf_m=cfg.d_sf_m, vehicle_radius_m=cfg.vehicle_radius_m),
         "duration_s": round(end_s, 2),
         "completed": result.completed,
@@ -235,6 +272,7 @@ def report(result: FlightResult) -> dict[str, Any]:
         "holds": holds_report(result.holds, t0_ns=result.t0_ns, t1_ns=result.t1_ns),
         "link": link_report(result, messages),
         "setpoints_at_vehicle": _setpoints_at_vehicle(result.statuses),
+        "guard_cuts": guard_cuts(result.statuses),
         # the base side's estimate of the vehicle clock against the truth the sim knows
         "clock": clock_report(
             [*result.clock_polls, *result.statuses.values()],
@@ -355,7 +393,9 @@ def run(args: argparse.Namespace) -> int:
                            vehicle_clock_offset_s=args.vehicle_clock_offset_s,
                            vehicle_clock_drift_ppm=args.vehicle_clock_drift_ppm,
                            laser_clock_offset_ms=args.laser_clock_offset_ms,
-                           laser_clock_skew_ppm=args.laser_clock_skew_ppm)
+                           laser_clock_skew_ppm=args.laser_clock_skew_ppm,
+                           guard=args.guard, compensation=args.compensation,
+                           delay_limit=args.delay_limit)
     except ValueError as exc:
         print(f"dkb sim: {flag_text(str(exc))}", file=sys.stderr)
         return 2
