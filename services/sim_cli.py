@@ -219,21 +219,27 @@ def _setpoints_at_vehicle(statuses: dict[str, ServiceStatus]) -> dict[str, int] 
             "dropped_over_limit": ex.dropped_over_limit, "reordered": ex.setpoints_reordered}
 
 
-GUARD_FIGURES = {"cuts": "guard_cuts", "cut_mean_m_s": "guard_cut_mean_m_s",
-                 "cut_max_m_s": "guard_cut_max_m_s", "blocked": "guard_blocked",
-                 "scans_unusable": "guard_scans_unusable"}
-
-
 def guard_cuts(statuses: dict[str, ServiceStatus]) -> dict[str, Any] | None:
     """The onboard guard's cuts as the executor last answered: outputs slowed, the mean and
-    largest cut of the speed, outputs held for want of a fresh scan (None: no answer, or an
-    executor without a guard)."""
+    largest cut of the speed, outputs held for want of a fresh scan (None: no answer)."""
     st = statuses.get("velocity_executor")
     ex = st.stats if st is not None else None
-    if not isinstance(ex, ExecutorStats) or not hasattr(ex, "guard_cuts"):
+    if not isinstance(ex, ExecutorStats):
         return None
-    return {"on": getattr(ex, "guard", None),
-            **{k: getattr(ex, attr, None) for k, attr in GUARD_FIGURES.items()}}
+    return {"on": ex.guard, "cuts": ex.guard_cuts, "cut_mean_m_s": ex.guard_cut_mean_m_s,
+            "cut_max_m_s": ex.guard_cut_max_m_s, "blocked": ex.guard_blocked,
+            "scans_unusable": ex.guard_scans_unusable}
+
+
+def delay_limit(statuses: dict[str, ServiceStatus]) -> dict[str, Any] | None:
+    """The joystick's limits that follow the delay as it last answered: the lowest v_max it
+    flew with and the largest data age behind it (None: no answer)."""
+    st = statuses.get("joystick")
+    js = st.stats if st is not None else None
+    if not isinstance(js, JoystickStats):
+        return None
+    return {"on": js.delay_limit, "v_max_min_m_s": js.v_max_min_m_s,
+            "age_max_ms": js.delay_age_max_ms}
 
 
 def report(result: FlightResult) -> dict[str, Any]:
@@ -272,7 +278,9 @@ def report(result: FlightResult) -> dict[str, Any]:
         "holds": holds_report(result.holds, t0_ns=result.t0_ns, t1_ns=result.t1_ns),
         "link": link_report(result, messages),
         "setpoints_at_vehicle": _setpoints_at_vehicle(result.statuses),
+        # the onboard guard (velocity_executor) and the joystick's delay limit
         "guard_cuts": guard_cuts(result.statuses),
+        "delay_limit": delay_limit(result.statuses),
         # the base side's estimate of the vehicle clock against the truth the sim knows
         "clock": clock_report(
             [*result.clock_polls, *result.statuses.values()],
@@ -316,6 +324,18 @@ def _print_report(rep: dict[str, Any], result: FlightResult, png: Path, out_dir:
         print(f"  at the vehicle     {sp['accepted']} set points accepted, dropped: "
               f"{sp['dropped_stale']} stale, {sp['dropped_future']} from the future, "
               f"{sp['dropped_out_of_order']} out of order")
+    g = rep["guard_cuts"]
+    if g is not None:
+        print("  onboard guard      " + (
+            "off" if not g["on"] else
+            f"{g['cuts']} outputs slowed (mean {_m_s(g['cut_mean_m_s'])}, largest "
+            f"{_m_s(g['cut_max_m_s'])}), {g['blocked']} held for want of a fresh scan"))
+    d = rep["delay_limit"]
+    if d is not None:
+        print("  delay limit        " + (
+            "off" if not d["on"] else
+            f"v_max down to {_m_s(d['v_max_min_m_s'])} (data {_ms(d['age_max_ms'])} old at "
+            "the most when applied)"))
     c = rep["clock"]
     limit = c.get("offset_error_limit_ms")
     over = "" if limit is None else (" within" if c.get("offset_error_ok") else " OVER")
@@ -333,6 +353,14 @@ def _print_report(rep: dict[str, Any], result: FlightResult, png: Path, out_dir:
         print("  hold after loss    " + ("never commanded zero velocity" if hold is None else
                                          f"zero velocity commanded {hold} ms after the loss"))
     print(f"  wrote {png}, {out_dir / 'report.json'} and {result.record_path}")
+
+
+def _m_s(v: float | None) -> str:
+    return "-" if v is None else f"{v:.3f} m/s"
+
+
+def _ms(v: float | None) -> str:
+    return "-" if v is None else f"{v:.0f} ms"
 
 
 def _holds_text(rep: dict[str, Any], log: Path) -> str:

@@ -66,8 +66,10 @@ def test_scenario_a_strict_attempts_at_the_wall(tmp_path: Path) -> None:
 
 
 def test_scenario_a_paper_head_on(tmp_path: Path) -> None:
-    """Scenario A in paper mode, every attempt head-on: no collision."""
-    rep = _fly(tmp_path, scenario="A", mode="paper", head_on_only=True, pilot_params=ATTEMPTS)
+    """Scenario A in paper mode, every attempt head-on: no collision, and the vehicle comes
+    to d_sf (v_max as in the paper: not shrunk by the delay limit, which slows the approach)."""
+    rep = _fly(tmp_path, scenario="A", mode="paper", head_on_only=True, pilot_params=ATTEMPTS,
+               delay_limit=False)
     print(json.dumps(rep))
     assert rep["collisions"] == 0
     assert rep["pilot"]["attempts_made"] >= 5  # type: ignore[index]
