@@ -245,6 +245,16 @@ class ClockSyncReply(Record):
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
+class DKBParamsReply(Record):
+    """The velocity executor's [dkb] table as its guard uses it (`params_to_wire`), served on
+    `dkb_params` for the boundary's start check."""
+
+    source: str = field(metadata=_spec(SOURCE))
+    stamp_ns: int = field(metadata=_spec(_STAMP))
+    params: Mapping[str, float | str] = field(metadata=_spec(StrMap(numbers=True)))
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
 class SimTruth(Record):
     """Simulator ground truth (only simulators, tests and reports read it)."""
 
@@ -285,6 +295,7 @@ MESSAGE_TYPES: dict[str, type[Record]] = {
         ServiceStatus,
         ClockSyncRequest,
         ClockSyncReply,
+        DKBParamsReply,
         SimTruth,
     )
 }
@@ -355,6 +366,7 @@ __all__ = [
     "SEGMENT_TYPES",
     "Boundary",
     "ClockSyncReply",
+    "DKBParamsReply",
     "ClockSyncRequest",
     "DecodeError",
     "FieldSegment",

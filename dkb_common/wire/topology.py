@@ -18,6 +18,7 @@ from dkb_common.wire.messages import (
     Boundary,
     ClockSyncReply,
     ClockSyncRequest,
+    DKBParamsReply,
     HapticState,
     RangeScan,
     Record,
@@ -200,12 +201,11 @@ CLOCK: Topic[ClockSyncReply] = Topic(
     description="NTP-style clock exchange, queryable on the vehicle",
     request_type=ClockSyncRequest,
 )
-DKB_PARAMS: Topic[Boundary] = Topic(
-    name="dkb_params", pattern="dkb_params", msg_type=Boundary, kind=Q, rate_hz=None,
+DKB_PARAMS: Topic[DKBParamsReply] = Topic(
+    name="dkb_params", pattern="dkb_params", msg_type=DKBParamsReply, kind=Q, rate_hz=None,
     priority=Priority.DATA, congestion=BLOCK, express=False, reliability=REL,
     latest_value=False, publishers=("velocity_executor",), subscribers=("boundary",),
-    description="the executor's [dkb] table in Boundary.params (no segments), for the "
-                "boundary's start check",
+    description="the executor's [dkb] table, for the boundary's start check",
 )
 SIM_TRUTH: Topic[SimTruth] = Topic(
     name="sim/truth", pattern="sim/truth", msg_type=SimTruth, kind=P, rate_hz=100.0,

@@ -61,7 +61,7 @@ from dkb_common.core.rangefinder import SonarConfig, find_sonar, sonar_scan
 from dkb_common.core.telemetry import TelemetryState, link_ok, telemetry_step, vehicle_state
 from dkb_common.protocols.mavlink import DistanceSample, LinkSample
 from dkb_common.wire.messages import (
-    Boundary,
+    DKBParamsReply,
     InputCounters,
     RangeScan,
     Record,
@@ -508,11 +508,10 @@ class VelocityExecutor:
         """A scan of this vehicle from scan/* (Zenoh thread), for the guard."""
         self.guard.on_scan(scan, key, self._clock.now_ns())
 
-    def dkb_params(self, _payload: bytes | None = None) -> Boundary:
-        """The answer on `dkb_params`: this executor's [dkb] table in Boundary.params."""
-        return Boundary(source=self._source, seq=0, stamp_ns=max(0, self._clock.now_ns()),
-                        segments=(), params=self.cfg.dkb.wire(), scan_stamps=(),
-                        state_stamp_ns=0, compensation_s=0.0)
+    def dkb_params(self, _payload: bytes | None = None) -> DKBParamsReply:
+        """The answer on `dkb_params`: this executor's [dkb] table."""
+        return DKBParamsReply(source=self._source, stamp_ns=max(0, self._clock.now_ns()),
+                              params=self.cfg.dkb.wire())
 
     def stream(self, now_ns: int) -> None:
         self.velocity.send(now_ns)

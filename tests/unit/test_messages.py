@@ -136,6 +136,10 @@ SAMPLES: dict[str, Callable[[], m.Record]] = {
     "ClockSyncReply": lambda: m.ClockSyncReply(
         source="uav1/clock", seq=4, t1_ns=100, t2_ns=5_000, t3_ns=5_010
     ),
+    "DKBParamsReply": lambda: m.DKBParamsReply(
+        source="uav1/velocity_executor", stamp_ns=5_000,
+        params={"v_max": 0.5, "d_sf": 0.6, "mode": "strict"},
+    ),
     "SimTruth": lambda: m.SimTruth(
         source="sim/vehicle",
         seq=11,

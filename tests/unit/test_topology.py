@@ -29,7 +29,7 @@ def test_required_topics_declared() -> None:
         "status": m.ServiceStatus,
         "svc": None,
         "clock": m.ClockSyncReply,
-        "dkb_params": m.Boundary,
+        "dkb_params": m.DKBParamsReply,
         "sim/truth": m.SimTruth,
         "sim/eyes": m.SimTruth,
     }

@@ -10,7 +10,7 @@ import pytest
 
 from dkb_common.core.dkb_table import DKBTable, compare_params
 from dkb_common.core.field import DEFAULT_COVERAGE_RAD
-from dkb_common.wire.messages import Boundary, RangeScan, decode, encode
+from dkb_common.wire.messages import DKBParamsReply, RangeScan, decode, encode
 from tests.unit.test_velocity_executor import MS, STEP_MS, Rig, engaged_rig, rigs  # noqa: F401
 
 ANGLES = np.radians(np.arange(-135.0, 135.25, 0.25))
@@ -105,7 +105,7 @@ def test_dkb_params_answer_is_the_table(rigs: list[Rig]) -> None:  # noqa: F811
     """`dkb_params` answers the executor's [dkb] table as it travels; it round-trips."""
     table = DKBTable(d_sf_m=0.8, d_th_m=1.5)
     rig = engaged_rig(rigs, dkb=table)
-    answer = decode(encode(rig.ex.dkb_params(None)), Boundary)
-    assert dict(answer.params) == table.wire() and answer.segments == ()
+    answer = decode(encode(rig.ex.dkb_params(None)), DKBParamsReply)
+    assert dict(answer.params) == table.wire()
     assert compare_params(DKBTable().wire(), answer.params) == (
         "d_sf_m: boundary 0.6, executor 0.8", "d_th_m: boundary 1.0, executor 1.5")
