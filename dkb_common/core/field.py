@@ -177,6 +177,13 @@ class Segment:
     _rt: tuple[tuple[float, ...], ...] = field(init=False)  # body -> sensor rotation rows
     _cos_c: float = field(init=False)
     _sin_c: float = field(init=False)
+    # (window_rad, below_m) -> the nearest returns' body directions and lambdas: a segment is
+    # immutable, so a fused field built again from the same segments reuses them
+    _nearest: dict[tuple[float, float], tuple[FloatArray, FloatArray]] = field(
+        init=False, default_factory=dict, repr=False)
+    # its horizontal arcs, whether it sees straight up and down, whether any ray is valid
+    _coverage: list[tuple[FloatArray, FloatArray, bool, bool, bool]] = field(
+        init=False, default_factory=list, repr=False)
 
     def __post_init__(self) -> None:
         flat = self.ranges.reshape(-1)
@@ -269,6 +276,24 @@ class Segment:
         )
 
     # -- nearest returns -------------------------------------------------------------------
+
+    def nearest_returns(self, window_rad: float, below_m: float) -> tuple[FloatArray, FloatArray]:
+        """Body directions and lambdas of `local_minima` (computed once per segment)."""
+        key = (window_rad, below_m)
+        hit = self._nearest.get(key)
+        if hit is None:
+            idx = self.local_minima(window_rad, below_m)
+            hit = (self.directions_at(idx), self.lambdas[idx])
+            self._nearest[key] = hit
+        return hit
+
+    def coverage_parts(self) -> tuple[FloatArray, FloatArray, bool, bool, bool]:
+        """(arc_lo, arc_hi, up, down, any valid) of this segment (computed once)."""
+        if not self._coverage:
+            lo, hi = _horizontal_arcs(self)
+            self._coverage.append((lo, hi, self.observes((0.0, 0.0, 1.0)),
+                                   self.observes((0.0, 0.0, -1.0)), bool(np.any(self.valid))))
+        return self._coverage[0]
 
     def local_minima(self, window_rad: float, below_m: float) -> npt.NDArray[np.int64]:
         """Indices of rays that are the nearest return within `window_rad` and below `below_m`."""
@@ -731,18 +756,15 @@ class RangeField:
         """The observed horizontal arcs and vertical axis, computed once per field."""
         cov = self._coverage
         if cov is None:
-            los, his = [], []
-            for seg in self.segments:
-                lo, hi = _horizontal_arcs(seg)
-                los.append(lo)
-                his.append(hi)
-            arcs = _merge_arcs(np.concatenate(los), np.concatenate(his)) if los else []
+            parts = [seg.coverage_parts() for seg in self.segments]
+            arcs = (_merge_arcs(np.concatenate([p[0] for p in parts]),
+                                np.concatenate([p[1] for p in parts])) if parts else [])
             cov = Coverage(
                 arc_lo=tuple(a for a, _ in arcs),
                 arc_hi=tuple(b for _, b in arcs),
-                up=self.observes((0.0, 0.0, 1.0)),
-                down=self.observes((0.0, 0.0, -1.0)),
-                blind=not any(bool(np.any(seg.valid)) for seg in self.segments),
+                up=any(p[2] for p in parts),
+                down=any(p[3] for p in parts),
+                blind=not any(p[4] for p in parts),
             )
             self._coverage = cov
         return cov
@@ -776,9 +798,9 @@ class RangeField:
         below = d_sf + d_th  # farther returns are implied by |v| <= v_max
         normals, lambdas = [], []
         for s in self.segments:
-            idx = s.local_minima(window_rad, below)
-            normals.append(s.directions_at(idx))
-            lambdas.append(s.lambdas[idx])
+            dirs, lam_s = s.nearest_returns(window_rad, below)
+            normals.append(dirs)
+            lambdas.append(lam_s)
         n = np.concatenate(normals) if normals else np.zeros((0, 3))
         lam = np.concatenate(lambdas) if lambdas else np.zeros(0)
         b = v_max * (lam - d_sf) / d_th
