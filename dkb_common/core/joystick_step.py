@@ -76,6 +76,9 @@ class StepParams:
     delay_margin_m: float | None = None
     tracking_lag_ms: float = 0.0  # the vehicle's velocity lag, counted in that age
     setpoint_hold_ms: float = 0.0  # a set point stays in effect this long at most (stream period)
+    # the longest one-way link delay to fly through: added to the age limits judged on the
+    # vehicle clock (data that old is not stale, only slower to fly on: the delay limit)
+    link_delay_ms: float = 0.0
     no_boundary_params: DKBParams = dataclasses.field(init=False)
 
     def __post_init__(self) -> None:
@@ -88,7 +91,7 @@ class StepParams:
         m = self.delay_margin_m
         if m is not None and not (math.isfinite(m) and m > 0.0):
             raise ValueError(f"delay_margin_m: must be finite and > 0, got {m!r}")
-        for name in ("tracking_lag_ms", "setpoint_hold_ms"):
+        for name in ("tracking_lag_ms", "setpoint_hold_ms", "link_delay_ms"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"{name}: must be finite and >= 0, got {v!r}")
@@ -187,12 +190,14 @@ def fail_reason(inp: StepInput, params: StepParams) -> FailReason | None:
         return FailReason.NO_BOUNDARY
     if inp.boundary_age_ms > params.boundary_stale_ms:
         return FailReason.BOUNDARY_STALE
-    scans_limit_ms = params.scan_stale_ms + params.boundary_stale_ms + slack_ms
+    scans_limit_ms = (params.scan_stale_ms + params.boundary_stale_ms + params.link_delay_ms
+                      + slack_ms)
     if inp.scans_age_ms is None or inp.scans_age_ms > scans_limit_ms:
         return FailReason.BOUNDARY_SCANS_OLD
     if inp.velocity_body_m_s is None:
         return FailReason.STATE_STALE
-    if inp.state_age_ms is None or inp.state_age_ms > params.state_stale_ms + slack_ms:
+    state_limit_ms = params.state_stale_ms + params.link_delay_ms + slack_ms
+    if inp.state_age_ms is None or inp.state_age_ms > state_limit_ms:
         return FailReason.STATE_OLD
     if inp.force_n is None or inp.device_age_ms is None:
         return FailReason.NO_DEVICE_SAMPLE

@@ -88,7 +88,10 @@ class BoundaryConfig(ServiceConfig):
     compensate: bool = True
     extra_latency_ms: float | None = None  # None: measured RTT / 2 + one set-point period
     clock_sync_period_s: float = 0.2
-    scan_stale_ms: float | None = None  # None: the scan topic's limit
+    scan_stale_ms: float | None = None  # None: the scan topic's limit + max_link_delay_ms
+    # the longest one-way delay of the link from the vehicle: scans this much older than the
+    # scan topic's limit are still fused (the joystick's delay limit slows the vehicle)
+    max_link_delay_ms: float = 250.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.publish_hz) and 0.0 < self.publish_hz <= 1000.0):
@@ -99,12 +102,17 @@ class BoundaryConfig(ServiceConfig):
         if not (math.isfinite(self.clock_sync_period_s) and 0.05 <= self.clock_sync_period_s
                 <= 60.0):
             raise ValueError(f"clock_sync_period_s: {self.clock_sync_period_s!r} not in [0.05, 60]")
+        if not (math.isfinite(self.max_link_delay_ms) and 0.0 <= self.max_link_delay_ms
+                <= 5000.0):
+            raise ValueError(f"max_link_delay_ms: {self.max_link_delay_ms!r} not in [0, 5000]")
         if self.scan_stale_ms is not None and not (0.0 < self.scan_stale_ms <= 10_000.0):
             raise ValueError(f"scan_stale_ms: {self.scan_stale_ms!r} not in (0, 10000]")
 
     @property
     def scan_stale_limit_ms(self) -> float:
-        return self.scan_stale_ms if self.scan_stale_ms is not None else SCAN.stale_ms()
+        if self.scan_stale_ms is not None:
+            return self.scan_stale_ms
+        return SCAN.stale_ms() + self.max_link_delay_ms
 
 
 class BoundaryNode:

@@ -112,6 +112,9 @@ class JoystickConfig(ServiceConfig):
     delay_limit: bool = True
     delay_margin_m: float = 0.1
     tracking_lag_ms: float = 250.0  # the vehicle's velocity time constant (vehicle_sim tau_s)
+    # the longest one-way delay of the link to the vehicle: data this much older than the
+    # topics' limits still flies (slower, by the delay limit) instead of failing safe
+    max_link_delay_ms: float = 250.0
 
     def __post_init__(self) -> None:
         for name in ("k1", "k2"):
@@ -136,6 +139,9 @@ class JoystickConfig(ServiceConfig):
                              f"[{SETPOINT_HZ:g}, loop_hz]")
         if not (math.isfinite(self.delay_margin_m) and 0.0 < self.delay_margin_m <= 10.0):
             raise ValueError(f"delay_margin_m: {self.delay_margin_m!r} not in (0, 10]")
+        if not (math.isfinite(self.max_link_delay_ms) and 0.0 <= self.max_link_delay_ms
+                <= 5000.0):
+            raise ValueError(f"max_link_delay_ms: {self.max_link_delay_ms!r} not in [0, 5000]")
         if not (math.isfinite(self.tracking_lag_ms) and 0.0 <= self.tracking_lag_ms <= 10_000.0):
             raise ValueError(f"tracking_lag_ms: {self.tracking_lag_ms!r} not in [0, 10000]")
 
@@ -151,6 +157,7 @@ class JoystickConfig(ServiceConfig):
             delay_margin_m=self.delay_margin_m if self.delay_limit else None,
             tracking_lag_ms=self.tracking_lag_ms,
             setpoint_hold_ms=1e3 / SETPOINT_HZ,
+            link_delay_ms=self.max_link_delay_ms,
         )
 
 

@@ -95,6 +95,23 @@ def test_fail_reason(changes: dict[str, Any], reason: FailReason | None) -> None
 
 
 @pytest.mark.parametrize(
+    ("changes", "reason"),
+    [
+        ({"state_age_ms": 351.0}, None),  # state limit + 250 ms link + 1 ms uncertainty
+        ({"state_age_ms": 351.5}, R.STATE_OLD),
+        ({"scans_age_ms": 451.0}, None),  # scan + boundary limits + 250 ms + 1 ms
+        ({"scans_age_ms": 451.1}, R.BOUNDARY_SCANS_OLD),
+        ({"boundary_age_ms": 100.1}, R.BOUNDARY_STALE),  # a receipt age: the link adds none
+    ],
+)
+def test_fail_reason_over_a_slow_link(changes: dict[str, Any], reason: FailReason | None) -> None:
+    """With link_delay_ms the ages judged on the vehicle clock may be that much older; the
+    boundary's receipt age (local clock) keeps its limit."""
+    slow = dataclasses.replace(P, link_delay_ms=250.0)
+    assert fail_reason(inp(**changes), slow) is reason
+
+
+@pytest.mark.parametrize(
     ("changes", "v_ref_x", "xi_ref_x", "active", "force_x"),
     [
         ({}, BOUND_M_S, K2 * BOUND_M_S, True, 4.0),  # a limited push: riding the boundary
