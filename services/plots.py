@@ -99,7 +99,7 @@ def flight_figure(s: Series, cfg: FlightConfig,
     and named above the top one; `holds` and link `outages` (start_s, end_s) are shaded on
     every time axis. The legends stand outside the axes, over no data.
     """
-    axes_idx = (0, 1)  # forward and sideways; the vehicle flies level
+    axes_idx = (0, 1, 2)  # forward, sideways and up
     names = "xyz"
     fig = plt.figure(figsize=(12.0, 2.3 * (len(axes_idx) + 1) + 1.0), layout="constrained")
     grid = fig.add_gridspec(len(axes_idx) + 1, 2, width_ratios=(2.2, 1.0))
@@ -117,6 +117,8 @@ def flight_figure(s: Series, cfg: FlightConfig,
     ax_c = fig.add_subplot(grid[len(axes_idx), 0], sharex=vel_axes[0])
     clr = np.where(np.isfinite(s.clearance_m), s.clearance_m, np.nan)
     ax_c.plot(s.truth_t, clr, "k-", lw=1.0, label="clearance")
+    if len(s.position_m):
+        ax_c.plot(s.truth_t, s.position_m[:, 2], "-", color="0.6", lw=1.0, label="altitude")
     ax_c.axhline(cfg.d_sf_m, color="r", lw=1.0, label=f"$d_{{sf}}$ = {cfg.d_sf_m} m")
     ax_c.axhline(cfg.vehicle_radius_m, color="r", lw=0.8, ls=":",
                  label=f"vehicle radius {cfg.vehicle_radius_m} m")
@@ -124,7 +126,7 @@ def flight_figure(s: Series, cfg: FlightConfig,
     _shade(ax_c, holds, outages)
     _mark(ax_c, events, label=False)
     ax_c.set_xlabel("time (s) since every service was up")
-    ax_c.set_ylabel("clearance (m)")
+    ax_c.set_ylabel("clearance, altitude (m)")
     ax_c.grid(True, alpha=0.3)
     # one legend for the time axes (the velocity panels share their curves), below them all
     handles, labels = vel_axes[0].get_legend_handles_labels()

@@ -53,12 +53,13 @@ def test_legends_cover_no_axes(figure: Figure) -> None:
 
 
 def test_time_legend_names_every_curve(figure: Figure) -> None:
-    """The one legend of the time panels names the velocity curves and the clearance lines."""
+    """The one legend of the time panels names the velocity curves, the clearance and altitude
+    and the clearance lines."""
     (legend,) = figure.legends
     texts = [t.get_text() for t in legend.get_texts()]
-    assert texts[:4] == ["pilot input $k_1 f$", "set point $v_{ref}$", "vehicle velocity",
-                         "clearance"]
-    assert len(texts) == 6
+    assert texts[:5] == ["pilot input $k_1 f$", "set point $v_{ref}$", "vehicle velocity",
+                         "clearance", "altitude"]
+    assert len(texts) == 7
 
 
 def test_loss_label_is_outside_the_data(figure: Figure) -> None:
