@@ -8,8 +8,12 @@ class that opens its resources in `_open()`, closes them in `_close()` and runs 
 
 from __future__ import annotations
 
+import cProfile
 import logging
+import os
+import re
 import threading
+import time
 from collections.abc import Callable
 from types import TracebackType
 from typing import Protocol, Self
@@ -17,6 +21,9 @@ from typing import Protocol, Self
 log = logging.getLogger("dkb.lifecycle")
 
 JOIN_TIMEOUT_S = 2.0
+# env: a directory each Worker thread writes a cProfile of its own CPU time to when it ends,
+# as <pid>.<worker name>.prof (thread CPU time, so a sleep costs nothing; docs/benchmarks.md)
+PROFILE_DIR_ENV = "DKB_PROFILE_DIR"
 
 
 class Link(Protocol):
@@ -50,10 +57,27 @@ class Worker:
 
     def _main(self) -> None:
         try:
-            self._fn()
+            profile_dir = os.environ.get(PROFILE_DIR_ENV)
+            if profile_dir:
+                self._profiled(profile_dir)
+            else:
+                self._fn()
         except Exception:
             if not self.stop_event.is_set():
                 log.exception("worker %s failed", self.name)
+
+    def _profiled(self, profile_dir: str) -> None:
+        prof = cProfile.Profile(time.thread_time_ns, 1e-9)
+        prof.enable()
+        try:
+            self._fn()
+        finally:
+            prof.disable()
+            safe = re.sub(r"[^A-Za-z0-9_.-]", "_", self.name)
+            try:
+                prof.dump_stats(os.path.join(profile_dir, f"{os.getpid()}.{safe}.prof"))
+            except OSError as e:
+                log.warning("worker %s: cannot write its profile: %s", self.name, e)
 
     def start(self) -> None:
         if self._thread is not None:
