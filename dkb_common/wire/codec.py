@@ -69,13 +69,19 @@ class Spec:
         return self.check(value, path)
 
 
+_INT_TYPES = (int, np.integer)
+_NUMBER_TYPES = (int, float, np.integer, np.floating)
+
+
 @dataclass(frozen=True)
 class Int(Spec):
     lo: int = 0
     hi: int = MAX_INT
 
     def check(self, value: Any, path: str) -> int:
-        if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        if type(value) is int and self.lo <= value <= self.hi:  # the common case
+            return value
+        if isinstance(value, bool) or not isinstance(value, _INT_TYPES):
             raise ValueError(f"{path}: expected int, got {_tname(value)}")
         v = int(value)
         if not self.lo <= v <= self.hi:
@@ -90,7 +96,9 @@ class Float(Spec):
     allow_inf: bool = False  # +inf only
 
     def check(self, value: Any, path: str) -> float:
-        if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        if type(value) is float and math.isfinite(value) and self.lo <= value <= self.hi:
+            return value  # the common case
+        if isinstance(value, bool) or not isinstance(value, _NUMBER_TYPES):
             raise ValueError(f"{path}: expected float, got {_tname(value)}")
         v = float(value)
         if math.isnan(v) or (math.isinf(v) and not (self.allow_inf and v > 0)):
@@ -163,11 +171,23 @@ class Array(Spec):
     hi: float = math.inf
     _wire_dtype: np.dtype[Any] = dataclasses.field(init=False, repr=False, compare=False)
     _native_dtype: np.dtype[Any] = dataclasses.field(init=False, repr=False, compare=False)
+    # a small array of fixed shape (a 3-vector, a rotation) has a fast path: its shape, its
+    # wire shape and byte count, or None for every other array
+    _fixed: tuple[tuple[int, ...], list[int], int] | None = dataclasses.field(
+        init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         # the numpy dtypes, made once per spec
         object.__setattr__(self, "_wire_dtype", np.dtype(self.dtype))
         object.__setattr__(self, "_native_dtype", np.dtype(self.dtype).newbyteorder("="))
+        fixed = None
+        if (all(d is not None and d > 1 for d in self.shape) and not self.ranges
+                and self._native_dtype == self._wire_dtype):
+            dims = tuple(d for d in self.shape if d is not None)
+            size = math.prod(dims)
+            if size <= SMALL_ARRAY and size >= self.min_len:
+                fixed = (dims, list(dims), size * self._wire_dtype.itemsize)
+        object.__setattr__(self, "_fixed", fixed)
 
     @property
     def kind_name(self) -> str:
@@ -175,6 +195,13 @@ class Array(Spec):
 
     def check(self, value: Any, path: str) -> npt.NDArray[Any]:
         native = self._native_dtype
+        fixed = self._fixed
+        if (fixed is not None and type(value) is np.ndarray and value.dtype == native
+                and value.shape == fixed[0]):  # the common case, without numpy reductions
+            self._check_floats(value.ravel().tolist(), path)
+            arr = value.copy()
+            arr.setflags(write=False)
+            return arr
         if isinstance(value, np.ndarray):
             if value.dtype.kind not in "fiu":
                 raise ValueError(f"{path}: expected {self.kind_name} array, got {value.dtype}")
@@ -211,18 +238,31 @@ class Array(Spec):
         # dtype and shape: only its values need checking, no copy
         if (isinstance(value, np.ndarray) and not value.flags.writeable
                 and value.dtype == self._native_dtype):
-            self._check_values(value, path)
+            if self._fixed is not None and value.shape == self._fixed[0]:
+                self._check_floats(value.ravel().tolist(), path)
+            else:
+                self._check_values(value, path)
             return value
         return self.check(value, path)
 
+    def _check_floats(self, vals: list[float], path: str) -> None:
+        """The value checks of a small array, on its elements as Python floats."""
+        # a nan or inf makes the sum so (a finite sum proves all finite; else look closer)
+        if not math.isfinite(sum(vals)) and not all(math.isfinite(v) for v in vals):
+            raise ValueError(f"{path}: non-finite value")
+        if vals and (min(vals) < self.lo or max(vals) > self.hi):
+            raise ValueError(f"{path}: value out of range [{self.lo}, {self.hi}]")
+
     def _check_values(self, arr: npt.NDArray[Any], path: str) -> None:
         if arr.size <= SMALL_ARRAY and not self.ranges:  # plain floats beat numpy here
-            vals = arr.ravel().tolist()
-            # a nan or inf makes the sum so (a finite sum proves all finite; else look closer)
-            if not math.isfinite(sum(vals)) and not all(math.isfinite(v) for v in vals):
-                raise ValueError(f"{path}: non-finite value")
-            if vals and (min(vals) < self.lo or max(vals) > self.hi):
-                raise ValueError(f"{path}: value out of range [{self.lo}, {self.hi}]")
+            self._check_floats(arr.ravel().tolist(), path)
+            return
+        if self.ranges and arr.size <= SMALL_ARRAY:  # a rangefinder's few rays
+            negative = [v for v in arr.ravel().tolist() if v < 0.0]  # nan is not
+            if negative:
+                if -math.inf in negative:
+                    raise ValueError(f"{path}: -inf range")
+                raise ValueError(f"{path}: negative range {min(negative)}")
             return
         if self.ranges:
             if np.any(np.isneginf(arr)):
@@ -241,6 +281,15 @@ class Array(Spec):
         return {"dtype": self.dtype, "shape": list(arr.shape), "data": arr.tobytes()}
 
     def from_wire(self, obj: Any, path: str) -> Any:
+        fixed = self._fixed
+        if fixed is not None and type(obj) is dict and len(obj) == 3:
+            # the common case: exactly this dtype and fixed shape (ints, not floats or bools)
+            shape, data = obj.get("shape"), obj.get("data")
+            if (obj.get("dtype") == self.dtype and type(shape) is list and shape == fixed[1]
+                    and all(type(d) is int for d in shape)
+                    and type(data) is bytes and len(data) == fixed[2]):
+                a = np.frombuffer(data, dtype=self._wire_dtype)
+                return a if len(fixed[0]) == 1 else a.reshape(fixed[0])
         if not isinstance(obj, dict) or len(obj) != 3 or not _ARRAY_KEYS.issuperset(obj):
             raise ValueError(f"{path}: expected {self.kind_name} array (map of dtype, shape, "
                              "data)")
@@ -461,19 +510,28 @@ def _fields_of(cls: type) -> tuple[tuple[tuple[str, Spec], ...], frozenset[str]]
     return hit
 
 
+_PATHS: dict[type, tuple[tuple[str, Spec, str], ...]] = {}
+
+
+def _paths_of(cls: type) -> tuple[tuple[str, Spec, str], ...]:
+    """(name, spec, "Class.name") of each field: a record's field paths in its errors."""
+    hit = _PATHS.get(cls)
+    if hit is None:
+        hit = tuple((n, s, f"{cls.__name__}.{n}") for n, s in _fields_of(cls)[0])
+        _PATHS[cls] = hit
+    return hit
+
+
 class Record:
     """Base of messages and nested records: validation, equality and wire conversion."""
 
     KIND: ClassVar[str] = ""  # the wire `kind` of a nested record, if it has one
 
     def __post_init__(self) -> None:
-        self._normalise(type(self).__name__)
-
-    def _normalise(self, path: str) -> None:
-        for name, spec in _fields_of(type(self))[0]:
-            value = spec.check(getattr(self, name), f"{path}.{name}")
-            object.__setattr__(self, name, value)
-        self._check_invariants(path)
+        cls = type(self)
+        for name, spec, where in _paths_of(cls):
+            object.__setattr__(self, name, spec.check(getattr(self, name), where))
+        self._check_invariants(cls.__name__)
 
     def _check_invariants(self, path: str) -> None:
         """Cross-field checks; raise ValueError naming `path.field`."""

@@ -379,8 +379,12 @@ def decode(data: bytes, expected_type: type[M]) -> M:
     obj = _unpack(data, name)
     if obj["type"] != name:
         raise DecodeError(f"{name}: message type {_short(obj['type'])}, expected {name}")
+    return _from_envelope(obj, expected_type)
+
+
+def _from_envelope(obj: dict[str, Any], expected_type: type[M]) -> M:
     try:
-        return expected_type._from_wire(obj["msg"], name)
+        return expected_type._from_wire(obj["msg"], expected_type.__name__)
     except DecodeError:
         raise
     except (ValueError, TypeError, OverflowError) as e:
@@ -393,7 +397,7 @@ def decode_any(data: bytes) -> Record:
     name = obj["type"]
     if not isinstance(name, str) or name not in MESSAGE_TYPES:
         raise DecodeError(f"message: unknown type {_short(name)}")
-    return decode(data, MESSAGE_TYPES[name])
+    return _from_envelope(obj, MESSAGE_TYPES[name])
 
 
 def replace(msg: M, **changes: Any) -> M:

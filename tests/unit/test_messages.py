@@ -338,6 +338,14 @@ def _set(path: list[Any], value: Any) -> Callable[[dict[str, Any]], None]:
     return edit
 
 
+def _ranges(ranges: np.ndarray[Any, Any]) -> Callable[[dict[str, Any]], None]:
+    """Replace a scan's ranges by others."""
+    def edit(wire: dict[str, Any]) -> None:
+        wire["msg"]["ranges_m"] = {"dtype": "<f4", "shape": [ranges.size], "data": ranges.tobytes()}
+
+    return edit
+
+
 def _delete(path: list[Any]) -> Callable[[dict[str, Any]], None]:
     def edit(wire: dict[str, Any]) -> None:
         node: Any = wire
@@ -375,6 +383,22 @@ DECODE_CASES: list[tuple[str, Callable[[dict[str, Any]], None], str]] = [
     ),
     (
         "RangeScan",
+        _set(["msg", "ranges_m", "data"], np.array([1, -0.5, np.nan, -0.25], "<f4").tobytes()),
+        "RangeScan.ranges_m: negative range -0.5",
+    ),
+    # a laser's many rays are checked with numpy, a rangefinder's few with floats: both refuse
+    (
+        "RangeScan",
+        _ranges(np.array([1.0] * 30 + [-np.inf], "<f4")),
+        "RangeScan.ranges_m: -inf range",
+    ),
+    (
+        "RangeScan",
+        _ranges(np.array([1.0] * 30 + [np.nan, -0.5, -0.25], "<f4")),
+        "RangeScan.ranges_m: negative range -0.5",
+    ),
+    (
+        "RangeScan",
         _set(
             ["msg", "mount_rotation", "data"], np.eye(3).T.astype("<f8").tobytes()[:-8] + bytes(8)
         ),
@@ -392,6 +416,17 @@ DECODE_CASES: list[tuple[str, Callable[[dict[str, Any]], None], str]] = [
         _set(["msg", "position_world_m", "data"], np.array([0, np.nan, 0], "<f8").tobytes()),
         "VehicleState.position_world_m: non-finite",
     ),
+    # a fixed small shape (a 3-vector, a rotation) is decoded on a fast path: its edges
+    ("VehicleState", _set(["msg", "velocity_body_m_s", "shape"], [3.0]), "velocity_body_m_s: exp"),
+    ("VehicleState", _set(["msg", "velocity_body_m_s", "shape"], [True]), "velocity_body_m_s: exp"),
+    ("VehicleState", _set(["msg", "velocity_body_m_s", "dtype"], "<f4"), "velocity_body_m_s: exp"),
+    ("VehicleState", _set(["msg", "velocity_body_m_s", "data"], bytes(16)), "velocity_body_m_s: e"),
+    (
+        "VehicleState",
+        _set(["msg", "velocity_body_m_s", "data"], np.array([0, 101.0, 0], "<f8").tobytes()),
+        "VehicleState.velocity_body_m_s: value out of range [-100.0, 100.0]",
+    ),
+    ("RangeScan", _set(["msg", "mount_rotation", "shape"], [3, 3.0]), "mount_rotation: expected"),
     ("VelocitySetpoint", _set(["msg", "input_stamps"], [["a"]]), "input_stamps[0]: expected [id"),
     ("VelocitySetpoint", _set(["msg", "input_stamps"], {"a": 1}), "input_stamps: expected list"),
     ("VelocitySetpoint", _set(["msg", "input_stamps"], [["a b", 1]]), "input_stamps[0][0]: 'a b"),
