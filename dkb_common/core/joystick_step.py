@@ -130,7 +130,11 @@ def prepare_boundary(msg: Boundary, rx_ns: int, *, k1: float, k2: float) -> Held
                         oldest_scan_ns=oldest)
 
 
-@dataclass(frozen=True, kw_only=True, eq=False)
+# StepInput and StepOutput are made every tick: slotted values, not frozen (a frozen
+# dataclass's __init__ sets each field through object.__setattr__, about twice the cost)
+
+
+@dataclass(kw_only=True, eq=False, slots=True)
 class StepInput:
     """What one tick sees; an age of None means that input is not there."""
 
@@ -206,7 +210,7 @@ def fail_reason(inp: StepInput, params: StepParams) -> FailReason | None:
     return None
 
 
-@dataclass(frozen=True, kw_only=True, eq=False)
+@dataclass(kw_only=True, eq=False, slots=True)
 class StepOutput:
     """What one tick computed."""
 

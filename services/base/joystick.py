@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 from dkb_common.config import ServiceConfig
@@ -163,17 +163,6 @@ class _Current:
     held: HeldBoundary
 
 
-@dataclass(frozen=True, kw_only=True, eq=False)
-class _Tick:
-    """What the last tick computed (read by the set-point and haptic outputs)."""
-
-    out: StepOutput | None = None
-    position_m: FloatArray = field(default_factory=lambda: ZERO3)
-    xi_applied: FloatArray = field(default_factory=lambda: ZERO3)
-    current: _Current | None = None  # None while failing safe
-    state: VehicleState | None = None
-
-
 class JoystickNode:
     """The service: device loop, set points, haptic state, boundary and state inputs."""
 
@@ -194,7 +183,12 @@ class JoystickNode:
         self._on_change = 0  # set points sent on change, between the stream's
         self._min_change_ns = (round(1e9 / cfg.on_change_max_hz) if cfg.on_change_max_hz > 0
                                else None)
-        self._last = _Tick()
+        # what the last tick computed (read by the set-point and haptic outputs)
+        self._out: StepOutput | None = None
+        self._position_m: FloatArray = ZERO3
+        self._xi_applied: FloatArray = ZERO3
+        self._flying_on: _Current | None = None  # the boundary flown on; None failing safe
+        self._state: VehicleState | None = None
         self._withheld = 0  # set-point periods before the vehicle clock was known
         self._sp_rate = RateMeter()
         self._age_max_ms: float | None = None  # flying, since start
@@ -240,11 +234,10 @@ class JoystickNode:
             clock_syncs=vc.syncs,
             rtt_ms=vc.rtt_ns() / 1e6,
         ), self.params)
-        applied = self.device.command(out.xi_ref_m)
-        self._last = _Tick(
-            out=out, position_m=sample.position_m if sample is not None else ZERO3,
-            xi_applied=applied, current=None if out.fail is not None else cur, state=state,
-        )
+        self._xi_applied = self.device.command(out.xi_ref_m)
+        self._out, self._state = out, state
+        self._position_m = sample.position_m if sample is not None else ZERO3
+        self._flying_on = None if out.fail is not None else cur
         if out.fail is not self._history.current:
             self._note(out, now)
         if out.age_ms is not None:
@@ -293,24 +286,24 @@ class JoystickNode:
             # base-clock time, which the executor can only drop; the vehicle holds meanwhile
             self._withheld += 1
             return False
-        t = self._last
+        out, cur, state = self._out, self._flying_on, self._state
         stamps: list[tuple[str, int]] = []
         b_stamp = 0
-        if t.current is not None:
-            stamps.extend(t.current.msg.scan_stamps)
-            b_stamp = t.current.msg.stamp_ns
-        if t.state is not None:
-            stamps.append((t.state.source, t.state.stamp_ns))
+        if cur is not None:
+            stamps.extend(cur.msg.scan_stamps)
+            b_stamp = cur.msg.stamp_ns
+        if state is not None:
+            stamps.append((state.source, state.stamp_ns))
         msg = VelocitySetpoint(
             source=self.svc.source,
             seq=self.cmd_out.next_seq(),
             stamp_ns=now,
             vehicle_stamp_ns=max(0, est.to_remote_ns(now)),
-            velocity_body_m_s=t.out.v_ref_m_s if t.out is not None else ZERO3,
+            velocity_body_m_s=out.v_ref_m_s if out is not None else ZERO3,
             yaw_rate_rad_s=0.0,
-            boundary_active=t.out is not None and t.out.active,
+            boundary_active=out is not None and out.active,
             boundary_stamp_ns=b_stamp,
-            fail_safe=fail_safe_text(t.out),
+            fail_safe=fail_safe_text(out),
             input_stamps=tuple(stamps),
         )
         self.cmd_out.put(msg)
@@ -319,15 +312,14 @@ class JoystickNode:
         return True
 
     def _publish_haptic(self, now: int) -> None:
-        t = self._last
-        out = t.out
+        out = self._out
         self.haptic_out.put(HapticState(
             source=self.svc.source,
             seq=self.haptic_out.next_seq(),
             stamp_ns=now,
-            position_m=t.position_m,
+            position_m=self._position_m,
             force_n=out.force_n if out is not None else ZERO3,
-            servo_ref_m=t.xi_applied,
+            servo_ref_m=self._xi_applied,
             v_ref_m_s=out.v_ref_m_s if out is not None else ZERO3,
             in_contact=out is not None and in_contact(out.xi_ref_m, out.xi_free_m),
         ))
@@ -341,7 +333,7 @@ class JoystickNode:
                                                timing.tick_us_max)
         dev = self.device.counters()
         cur = self._current
-        out = self._last.out
+        out = self._out
         return JoystickStats(
             fail_safe=h.current.value if h.current is not None else "",
             fail_safe_episodes=h.episodes,
