@@ -158,7 +158,7 @@ class RealtimeConfig:
     fifo_priority: int = 10  # low: above every normal thread, below the kernel's own
     nice: int = -10
     nice_other_threads: bool = False  # see docs/benchmarks.md: other services share the cores
-    spin_us: float = 50.0
+    spin_us: float = 30.0
     min_hz: float = 200.0
 
     def __post_init__(self) -> None:

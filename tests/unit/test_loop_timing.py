@@ -113,7 +113,7 @@ def test_only_fast_loops_ask_for_priority(monkeypatch: pytest.MonkeyPatch, hz: f
     loop.run()
     assert (calls == ["tick"]) is asked
     assert loop.priority == ("fifo 10" if asked else "normal")
-    assert loop._spin_ns == (50_000 if asked else 0)
+    assert loop._spin_ns == (30_000 if asked else 0)
 
 
 def _refuse(*_args: object) -> None:
@@ -186,11 +186,11 @@ def test_realtime_table_errors_name_the_key(table: dict[str, object], message: s
 
 def test_realtime_defaults() -> None:
     """By default every service asks SCHED_FIFO 10 for its >= 200 Hz loops (its other threads
-    keep their nice value), spinning 50 us."""
+    keep their nice value), spinning 30 us."""
     cfg = config_from_dict(ServiceConfig, {"identity": {"fleet": "f", "vehicle": "v",
                                                         "name": "joystick"}})
     assert cfg.realtime == RealtimeConfig(policy="auto", fifo_priority=10, nice=-10,
-                                          nice_other_threads=False, spin_us=50.0, min_hz=200.0)
+                                          nice_other_threads=False, spin_us=30.0, min_hz=200.0)
 
 
 
