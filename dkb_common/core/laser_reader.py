@@ -234,23 +234,25 @@ def laser_clock_stamp(
     """Host time of the scan at unwrapped timer `sensor_ms`, read at `receive_ns`, and the next
     clock; `mapped_ns` is the TM (or passive) map's stamp, used until the envelope has a line."""
     residual = receive_ns - sensor_ms * 1_000_000
-    env = list(lc.envelope)
-    if env and sensor_ms < env[-1][0]:
-        env = []  # the timer went back: another sensor, or it restarted
-    if env and sensor_ms // lc.bucket_ms == env[-1][0] // lc.bucket_ms:
+    env = lc.envelope
+    if env and env[-1][0] <= sensor_ms and sensor_ms // lc.bucket_ms == env[-1][0] // lc.bucket_ms:
+        # the current bucket: the complete ones, and so the line, stay as they are
         if residual < env[-1][1]:
-            env[-1] = (sensor_ms, residual)
+            lc = replace(lc, envelope=(*env[:-1], (sensor_ms, residual)))
     else:
-        env.append((sensor_ms, residual))
-    env = env[-lc.buckets:]
-    done = env[:-1]  # complete buckets only: the current one's least may still fall
-    line = fit_line([(float(x), float(r)) for x, r in done]) if len(done) >= LINE_BUCKETS else None
-    lc = _resolve(replace(lc, envelope=tuple(env), line=line))
+        if env and sensor_ms < env[-1][0]:
+            env = ()  # the timer went back: another sensor, or it restarted
+        env = (*env, (sensor_ms, residual))[-lc.buckets:]
+        done = env[:-1]  # complete buckets only: the current one's least may still fall
+        line = (fit_line([(float(x), float(r)) for x, r in done])
+                if len(done) >= LINE_BUCKETS else None)
+        lc = _resolve(replace(lc, envelope=env, line=line))
+    line = lc.line
     if line is None or (lc.anchor is not None and lc.delay_ns is None):
         return mapped_ns, lc
     # +0.5 ms: the middle of the timer's 1 ms tick, as the TM map's stamps (passive: none)
     if lc.delay_ns is None:  # passive: the envelope itself, moved under every bucket's least
-        below = max(line.at(x) - r for x, r in done)
+        below = max(line.at(x) - r for x, r in lc.envelope[:-1])
         return min(receive_ns, round(line.at(sensor_ms) - below) + sensor_ms * 1_000_000), lc
     x = sensor_ms + 0.5
     return round(line.at(x) + x * 1e6) - lc.delay_ns, lc

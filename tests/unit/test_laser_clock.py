@@ -7,6 +7,7 @@ import random
 import pytest
 
 from dkb_common.core.laser_reader import LaserClock, laser_clock_stamp, laser_clock_synced
+from dkb_common.core.timesync import fit_line
 from dkb_common.protocols.scip import ClockMap, ClockSample, estimate_clock
 
 MS = 1_000_000
@@ -113,3 +114,17 @@ def test_laser_clock_rejects_bad_settings(kwargs: dict[str, int]) -> None:
     """Bad bucket settings are refused with the field's name."""
     with pytest.raises(ValueError, match=next(iter(kwargs))):
         LaserClock(**kwargs)  # type: ignore[arg-type]
+
+
+def test_line_is_fitted_through_the_complete_buckets_after_every_scan() -> None:
+    """The line is fitted again only when a bucket completes; after every scan it is still the
+    fit through the complete buckets (jitter, a late scan, a timer that restarts)."""
+    rng = random.Random(3)
+    lc = LaserClock()
+    x = 5_000
+    for k in range(400):
+        x = 100 if k == 250 else x + rng.randrange(20, 40)  # k = 250: the timer restarts
+        _, lc = laser_clock_stamp(lc, x, x * MS + rng.randrange(0, 3 * MS), mapped_ns=0)
+        done = lc.envelope[:-1]
+        want = fit_line([(float(a), float(r)) for a, r in done]) if len(done) >= 3 else None
+        assert lc.line == want
