@@ -20,12 +20,14 @@ xi_ref = k2 v (eq. 6). Axes are the joystick's, aligned with the body frame FLU.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
-FloatArray = NDArray[np.float64]
+Vec3 = tuple[float, float, float]
+ZERO3: Vec3 = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -57,67 +59,71 @@ class JoystickParams:
             raise ValueError(f"workspace_m must be 3 finite numbers > 0, got {self.workspace_m!r}")
         object.__setattr__(self, "workspace_m", (float(ws[0]), float(ws[1]), float(ws[2])))
 
-    @property
+    @cached_property
     def servo_stiffness_n_m(self) -> float:
         """K = m w_n^2."""
         return self.mass_kg * (2 * math.pi * self.servo_natural_freq_hz) ** 2
 
-    @property
+    @cached_property
     def servo_damping_n_s_m(self) -> float:
         """B = 2 zeta w_n m."""
         return 2 * self.servo_damping_ratio * 2 * math.pi * self.servo_natural_freq_hz * (
             self.mass_kg)
 
 
-def _vec3(value: ArrayLike, what: str) -> FloatArray:
+def _vec3_numpy(value: ArrayLike, what: str) -> Vec3:
     arr = np.asarray(value, dtype=np.float64)
     if arr.shape != (3,) or not np.isfinite(arr).all():
         raise ValueError(f"{what} must be 3 finite numbers, got {value!r}")
-    return arr
+    x, y, z = arr.tolist()
+    return x, y, z
 
 
-def _floats3(value: ArrayLike, what: str) -> list[float]:
-    """`value` as 3 finite floats; a float64 3-vector skips numpy's checks (the 1 kHz path)."""
-    if isinstance(value, np.ndarray) and value.shape == (3,) and value.dtype == np.float64:
-        out: list[float] = value.tolist()
-        if math.isfinite(out[0] + out[1] + out[2]):  # a nan or inf anywhere makes it so
-            return out
-    return _vec3(value, what).tolist()  # type: ignore[no-any-return]
-
-
-def _zeros() -> FloatArray:
-    return np.zeros(3)
+def vec3(value: ArrayLike | Vec3, what: str) -> Vec3:
+    """`value` as 3 finite floats, ValueError naming `what` if it is not; a tuple of 3
+    floats (the 1 kHz path) skips numpy."""
+    if isinstance(value, tuple) and len(value) == 3:
+        x, y, z = value
+        if (type(x) is float and type(y) is float and type(z) is float
+                and math.isfinite(x + y + z)):  # a nan or inf anywhere makes the sum so
+            return x, y, z
+    return _vec3_numpy(value, what)
 
 
 @dataclass(frozen=True, kw_only=True)
 class JoystickState:
-    """Joystick state: end effector, hand anchor and the latest sensor and servo forces."""
+    """Joystick state: end effector, hand anchor and the latest sensor and servo forces, each
+    3 floats (x, y, z in the joystick's axes)."""
 
     t_s: float = 0.0
-    pos_m: FloatArray = field(default_factory=_zeros)
-    vel_m_s: FloatArray = field(default_factory=_zeros)
-    hand_pos_m: FloatArray = field(default_factory=_zeros)
-    force_meas_n: FloatArray = field(default_factory=_zeros)
-    servo_force_n: FloatArray = field(default_factory=_zeros)
+    pos_m: Vec3 = ZERO3
+    vel_m_s: Vec3 = ZERO3
+    hand_pos_m: Vec3 = ZERO3
+    force_meas_n: Vec3 = ZERO3
+    servo_force_n: Vec3 = ZERO3
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.t_s):
             raise ValueError(f"t_s must be finite, got {self.t_s!r}")
-        for name in ("pos_m", "vel_m_s", "hand_pos_m", "force_meas_n", "servo_force_n"):
-            object.__setattr__(self, name, _vec3(getattr(self, name), name))
+        for name in _STATE_FIELDS:
+            object.__setattr__(self, name, _vec3_numpy(getattr(self, name), name))
+
+
+_STATE_FIELDS = ("pos_m", "vel_m_s", "hand_pos_m", "force_meas_n", "servo_force_n")
 
 
 def initial_state(params: JoystickParams, pos_m: ArrayLike = (0.0, 0.0, 0.0),
                   t_s: float = 0.0) -> JoystickState:
     """The joystick at rest at pos_m, the pilot's hand relaxed on the handle."""
-    p = np.clip(_vec3(pos_m, "pos_m"), -np.array(params.workspace_m), params.workspace_m)
-    return JoystickState(t_s=t_s, pos_m=p, hand_pos_m=p.copy())
+    ws = np.array(params.workspace_m)
+    x, y, z = np.clip(_vec3_numpy(pos_m, "pos_m"), -ws, ws).tolist()
+    return JoystickState(t_s=t_s, pos_m=(x, y, z), hand_pos_m=(x, y, z))
 
 
 def step(
     state: JoystickState,
-    xi_ref_m: ArrayLike,
-    pilot_force_n: ArrayLike,
+    xi_ref_m: ArrayLike | Vec3,
+    pilot_force_n: ArrayLike | Vec3,
     dt_s: float,
     params: JoystickParams,
 ) -> JoystickState:
@@ -128,53 +134,53 @@ def step(
     """
     if not (math.isfinite(dt_s) and dt_s > 0):
         raise ValueError(f"dt_s must be finite and > 0, got {dt_s!r}")
-    ws = params.workspace_m
-    ref = _floats3(xi_ref_m, "xi_ref_m")
-    f_d = _floats3(pilot_force_n, "pilot_force_n")
+    ref = vec3(xi_ref_m, "xi_ref_m")
+    f_d = vec3(pilot_force_n, "pilot_force_n")
     k_s, b_s = params.servo_stiffness_n_m, params.servo_damping_n_s_m
-    k_h, b_h, tau_h = params.hand_stiffness_n_m, params.hand_damping_n_s_m, params.hand_force_tau_s
+    k_h, b_h = params.hand_stiffness_n_m, params.hand_damping_n_s_m
+    k_h_tau_h = k_h * params.hand_force_tau_s
     fmax, m = params.max_servo_force_n, params.mass_kg
     n_sub = max(1, math.ceil(dt_s / params.max_substep_s - 1e-9))
     h = dt_s / n_sub
-    pos, vel, hand = state.pos_m.tolist(), state.vel_m_s.tolist(), state.hand_pos_m.tolist()
-    f_meas, f_servo = state.force_meas_n.tolist(), state.servo_force_n.tolist()
-    # Plain floats per axis: at 1 kHz, numpy's per-call cost on 3-vectors would dominate.
-    for k in range(3):
-        lim = ws[k]
-        r = min(max(ref[k], -lim), lim)
-        x, v, xh = pos[k], vel[k], hand[k]
-        f_m, f_sv = f_meas[k], f_servo[k]
+    # Plain floats per axis, clamps as comparisons: at 1 kHz, numpy's per-call cost on
+    # 3-vectors, and even min() and max(), would dominate. The forces of the last sub-step
+    # are the state's (n_sub >= 1).
+    axes = []
+    total = 0.0  # of every result: not finite if any one is not
+    for lim, r, f_dk, x, v, xh in zip(params.workspace_m, ref, f_d, state.pos_m, state.vel_m_s,
+                                      state.hand_pos_m, strict=True):
+        r = -lim if r < -lim else lim if r > lim else r
         for _ in range(n_sub):
             f_spring = k_h * (xh - x)
-            vh = (f_d[k] - f_spring) / (k_h * tau_h)
+            vh = (f_dk - f_spring) / k_h_tau_h
             f_m = f_spring + b_h * (vh - v)
-            f_sv = min(max(k_s * (r - x) - b_s * v, -fmax), fmax)
+            f_sv = k_s * (r - x) - b_s * v
+            f_sv = -fmax if f_sv < -fmax else fmax if f_sv > fmax else f_sv
             # Semi-implicit Euler: velocity first, then positions with the new velocity.
             v += h * (f_sv + f_m) / m
             x += h * v
             xh += h * vh
             # Hard workspace stops: no penetration, no velocity into the stop.
             if x > lim:
-                x, v = lim, min(v, 0.0)
+                x, v = lim, (0.0 if v > 0.0 else v)
             elif x < -lim:
-                x, v = -lim, max(v, 0.0)
-        pos[k], vel[k], hand[k], f_meas[k], f_servo[k] = x, v, xh, f_m, f_sv
-    return _checked_state(state.t_s + dt_s, pos, vel, hand, f_meas, f_servo)
-
-
-_STATE_FIELDS = ("pos_m", "vel_m_s", "hand_pos_m", "force_meas_n", "servo_force_n")
-
-
-def _checked_state(t_s: float, *vectors: list[float]) -> JoystickState:
-    """A JoystickState from plain floats, checked with math.isfinite (numpy's checks in
-    __post_init__ cost more than the step itself at 1 kHz)."""
-    if not math.isfinite(t_s):
-        raise ValueError(f"t_s must be finite, got {t_s!r}")
+                x, v = -lim, (0.0 if v < 0.0 else v)
+        axes.append((x, v, xh, f_m, f_sv))
+        total += x + v + xh + f_m + f_sv
+    t_s = state.t_s + dt_s
+    vectors = tuple(zip(*axes, strict=True))
+    if not math.isfinite(t_s + total):  # a nan or inf, or finite ones too large to sum
+        _check_finite(t_s, vectors)
+    # checked as the dataclass checks: made without its checks
     out = object.__new__(JoystickState)
-    object.__setattr__(out, "t_s", t_s)
-    for name, vec in zip(_STATE_FIELDS, vectors, strict=True):
-        if not math.isfinite(vec[0] + vec[1] + vec[2]):
-            raise ValueError(f"{name} must be 3 finite numbers, got {vec!r}")
-        object.__setattr__(out, name, np.array(vec))
+    vars(out).update(zip(_STATE_FIELDS, vectors, strict=True), t_s=t_s)
     return out
 
+
+def _check_finite(t_s: float, vectors: tuple[tuple[float, ...], ...]) -> None:
+    """The ValueError JoystickState raises for its first non-finite field, if any."""
+    if not math.isfinite(t_s):
+        raise ValueError(f"t_s must be finite, got {t_s!r}")
+    for name, vec in zip(_STATE_FIELDS, vectors, strict=True):
+        if not all(math.isfinite(v) for v in vec):
+            raise ValueError(f"{name} must be 3 finite numbers, got {vec!r}")

@@ -23,7 +23,7 @@ import socket
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -32,6 +32,7 @@ from services.common.clock import MONOTONIC, Clock
 from services.common.lifecycle import Link, LinkBase
 
 FloatArray = npt.NDArray[np.float64]
+Vec3 = tuple[float, float, float]
 
 SAMPLE_MAGIC = b"DKBH"
 COMMAND_MAGIC = b"DKBC"
@@ -59,13 +60,13 @@ class HapticSample:
     received_ns: int  # the host's clock when it arrived
 
 
-@dataclass(frozen=True, kw_only=True, eq=False)
-class HapticCommand:
-    """One host command: the servo reference xi_ref (eq. 6)."""
+class HapticCommand(NamedTuple):
+    """One host command: the servo reference xi_ref (eq. 6). A NamedTuple: the device makes
+    one a millisecond, and a frozen dataclass costs more to make than the decoding."""
 
     seq: int
     stamp_ns: int  # the host's clock
-    servo_ref_m: FloatArray  # (3,)
+    servo_ref_m: Vec3
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -97,24 +98,30 @@ class HapticDevice(Link, Protocol):
 # --------------------------------------------------------------------------- codec
 
 
-def _vec(values: Sequence[float], name: str, limit: float) -> FloatArray:
+def _within(values: Vec3, name: str, limit: float) -> Vec3:
+    """The 3 values if each is within +-limit (so finite); else the first that is not."""
     x, y, z = values
     if -limit <= x <= limit and -limit <= y <= limit and -limit <= z <= limit:
-        return np.array((x, y, z))  # the 1 kHz path: within the limits, so finite
-    for v in values:
-        if not math.isfinite(v):
-            raise HapticDecodeError(f"{name}: non-finite value {v}")
-        if abs(v) > limit:
-            raise HapticDecodeError(f"{name}: {v} beyond +-{limit}")
-    return np.array(values, dtype=np.float64)
+        return values
+    bad = next(v for v in values if not -limit <= v <= limit)
+    if not math.isfinite(bad):
+        raise HapticDecodeError(f"{name}: non-finite value {bad}")
+    raise HapticDecodeError(f"{name}: {bad} beyond +-{limit}")
 
 
-def _check_out(value: npt.ArrayLike, name: str) -> tuple[float, float, float]:
+def _check_out(value: npt.ArrayLike | Vec3, name: str) -> Vec3:
+    """`value` as 3 finite floats for the wire; ValueError naming it if it is not."""
+    # the 1 kHz paths, without numpy's reductions: a float64 3-vector (the joystick's xi_ref),
+    # a tuple of 3 floats (haptic_sim's model state); a nan or inf anywhere makes the sum so
     if isinstance(value, np.ndarray) and value.shape == (3,) and value.dtype == np.float64:
-        x, y, z = value.tolist()  # the 1 kHz path: no numpy reductions on 3 numbers
-        if math.isfinite(x + y + z):  # a nan or inf anywhere makes the sum so
+        x, y, z = value.tolist()
+        if math.isfinite(x + y + z):
             return x, y, z
-        raise ValueError(f"{name}: expected a finite 3-vector, got {value!r}")
+    elif isinstance(value, tuple) and len(value) == 3:
+        x, y, z = value
+        if (type(x) is float and type(y) is float and type(z) is float
+                and math.isfinite(x + y + z)):
+            return x, y, z
     a = np.asarray(value, dtype=np.float64)
     if a.shape != (3,) or not np.all(np.isfinite(a)):
         raise ValueError(f"{name}: expected a finite 3-vector, got {value!r}")
@@ -122,7 +129,8 @@ def _check_out(value: npt.ArrayLike, name: str) -> tuple[float, float, float]:
     return x, y, z
 
 
-def _header(data: bytes, st: struct.Struct, magic: bytes, what: str) -> tuple[float, ...]:
+def _fields(data: bytes, st: struct.Struct, magic: bytes, what: str) -> tuple[Any, ...]:
+    """The struct's fields of a datagram whose length, magic and t_ns are right."""
     if len(data) != st.size:
         raise HapticDecodeError(f"{what}: length {len(data)}, expected {st.size}")
     fields = st.unpack(data)
@@ -130,11 +138,11 @@ def _header(data: bytes, st: struct.Struct, magic: bytes, what: str) -> tuple[fl
         raise HapticDecodeError(f"{what}: magic {fields[0]!r}, expected {magic!r}")
     if fields[2] < 0:
         raise HapticDecodeError(f"{what}: negative t_ns {fields[2]}")
-    return fields[1:]
+    return fields
 
 
 def encode_sample(
-    seq: int, stamp_ns: int, position_m: npt.ArrayLike, force_n: npt.ArrayLike
+    seq: int, stamp_ns: int, position_m: npt.ArrayLike | Vec3, force_n: npt.ArrayLike | Vec3
 ) -> bytes:
     """A device -> host datagram; ValueError on non-finite values."""
     p = _check_out(position_m, "position_m")
@@ -144,17 +152,14 @@ def encode_sample(
 
 def decode_sample(data: bytes, received_ns: int) -> HapticSample:
     """A device -> host datagram as a HapticSample; HapticDecodeError if it is not one."""
-    seq, t_ns, *rest = _header(bytes(data), SAMPLE_STRUCT, SAMPLE_MAGIC, "sample")
-    return HapticSample(
-        seq=int(seq),
-        stamp_ns=int(t_ns),
-        position_m=_vec(rest[0:3], "sample.position_m", MAX_POSITION_M),
-        force_n=_vec(rest[3:6], "sample.force_n", MAX_FORCE_N),
-        received_ns=received_ns,
-    )
+    _, seq, t_ns, *rest = _fields(bytes(data), SAMPLE_STRUCT, SAMPLE_MAGIC, "sample")
+    position = _within((rest[0], rest[1], rest[2]), "sample.position_m", MAX_POSITION_M)
+    force = _within((rest[3], rest[4], rest[5]), "sample.force_n", MAX_FORCE_N)
+    return HapticSample(seq=seq, stamp_ns=t_ns, position_m=np.array(position),
+                        force_n=np.array(force), received_ns=received_ns)
 
 
-def encode_command(seq: int, stamp_ns: int, servo_ref_m: npt.ArrayLike) -> bytes:
+def encode_command(seq: int, stamp_ns: int, servo_ref_m: npt.ArrayLike | Vec3) -> bytes:
     """A host -> device datagram; ValueError on non-finite values."""
     r = _check_out(servo_ref_m, "servo_ref_m")
     return COMMAND_STRUCT.pack(COMMAND_MAGIC, seq % SEQ_MOD, stamp_ns, *r)
@@ -162,12 +167,9 @@ def encode_command(seq: int, stamp_ns: int, servo_ref_m: npt.ArrayLike) -> bytes
 
 def decode_command(data: bytes) -> HapticCommand:
     """A host -> device datagram as a HapticCommand; HapticDecodeError if it is not one."""
-    seq, t_ns, *rest = _header(bytes(data), COMMAND_STRUCT, COMMAND_MAGIC, "command")
-    return HapticCommand(
-        seq=int(seq),
-        stamp_ns=int(t_ns),
-        servo_ref_m=_vec(rest, "command.servo_ref_m", MAX_POSITION_M),
-    )
+    _, seq, t_ns, x, y, z = _fields(bytes(data), COMMAND_STRUCT, COMMAND_MAGIC, "command")
+    return HapticCommand(seq=seq, stamp_ns=t_ns,
+                         servo_ref_m=_within((x, y, z), "command.servo_ref_m", MAX_POSITION_M))
 
 
 def seq_newer(a: int, b: int) -> bool:
@@ -283,9 +285,12 @@ class UdpHapticDevice(LinkBase):
             raise RuntimeError("UdpHapticDevice.command: not open")
         x, y, z = _check_out(servo_ref_m, "servo_ref_m")
         wx, wy, wz = self._ws
-        r = (min(max(x, -wx), wx), min(max(y, -wy), wy), min(max(z, -wz), wz))
-        applied = np.array(r)
-        data = COMMAND_STRUCT.pack(COMMAND_MAGIC, self._seq, self.clock.now_ns(), *r)
+        # clipped to the workspace (comparisons: cheaper than min and max at 1 kHz)
+        x = -wx if x < -wx else wx if x > wx else x
+        y = -wy if y < -wy else wy if y > wy else y
+        z = -wz if z < -wz else wz if z > wz else z
+        applied = np.array((x, y, z))
+        data = COMMAND_STRUCT.pack(COMMAND_MAGIC, self._seq, self.clock.now_ns(), x, y, z)
         self._seq = (self._seq + 1) % SEQ_MOD
         try:
             sock.send(data)
@@ -378,12 +383,13 @@ class UdpDeviceEndpoint(LinkBase):
                 self.send_errors += 1
                 self.last_error = f"recv: {e}"
                 break
-            cmd = self.offer_datagram(data, (str(addr[0]), int(addr[1])))
+            cmd = self.offer_datagram(data, addr)  # AF_INET: (host, port) already
             if cmd is not None:
                 newest = cmd
         return newest
 
-    def send(self, seq: int, stamp_ns: int, position_m: FloatArray, force_n: FloatArray) -> bool:
+    def send(self, seq: int, stamp_ns: int, position_m: npt.ArrayLike | Vec3,
+             force_n: npt.ArrayLike | Vec3) -> bool:
         """Send a sample to the last host heard from; False if there is none or it failed."""
         sock = self._socket("send")
         if self.peer is None:

@@ -37,10 +37,17 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-import numpy.typing as npt
 
 from dkb_common.config import ServiceConfig
-from dkb_common.sim.haptic_model import JoystickParams, JoystickState, initial_state, step
+from dkb_common.sim.haptic_model import (
+    ZERO3,
+    JoystickParams,
+    JoystickState,
+    Vec3,
+    initial_state,
+    step,
+    vec3,
+)
 from dkb_common.sim.pilot import (
     CONFIG_PILOTS,
     ConstantPush,
@@ -63,15 +70,17 @@ from dkb_common.wire.topology import SIM_EYES, SIM_PILOT, SIM_TRUTH
 from services.drivers.haptic import UdpDeviceEndpoint
 from services.runtime import Input, Service
 
-FloatArray = npt.NDArray[np.float64]
-
 #: config name -> dkb_common.sim.pilot.PILOTS name
 PILOT_KINDS: dict[str, str] = CONFIG_PILOTS
 WATCHING_PILOTS = frozenset({"wall_attempts", "waypoint_course"})  # they need sim/truth
 MAX_DT_S = 0.02  # a late tick steps the model by at most this
 _DUE_EPS_S = 1e-6  # a tick this close to the pilot's due time counts as due
-_ZERO3: FloatArray = np.zeros(3)
-_ZERO3.flags.writeable = False  # shared: no force, a servo reference of 0
+
+
+def tick_dt_s(elapsed_s: float) -> float:
+    """The model's step for a tick `elapsed_s` after the last: at least 10 us, a late tick at
+    most MAX_DT_S (comparisons: cheaper than min and max at 1 kHz)."""
+    return 1e-5 if elapsed_s < 1e-5 else MAX_DT_S if elapsed_s > MAX_DT_S else elapsed_s
 
 
 def _load_world(name: str | None) -> World | None:
@@ -256,7 +265,7 @@ class Device:
         self.commands_refused = 0
         self.joystick = joystick
         self.state: JoystickState = initial_state(joystick)
-        self.xi_ref: FloatArray = np.zeros(3)
+        self.xi_ref: Vec3 = ZERO3
         self.last_cmd_ns: int | None = None
         self.t_s: float | None = None  # pilot time of the last tick
         self.host_quiet = True
@@ -265,7 +274,7 @@ class Device:
         self.truth: SimTruth | None = None  # fresh truth of this tick
         self._seen: tuple[SimTruth | None, OtherVehicle | None] = (None, None)
         # the pilot's last force, which pilot gave it and the pilot time it is due again
-        self.force_n: FloatArray = np.zeros(3)
+        self.force_n: Vec3 = ZERO3
         self.force_of: Pilot | None = None
         self.force_due_s = 0.0
         host, port = endpoint.address
@@ -351,13 +360,14 @@ class Device:
         if truth is None:
             z = np.zeros(3)
             return PilotObservation.trusted(position_world_m=z, vel_world_m_s=z, yaw_rad=0.0,
-                                            joystick_pos_m=self.state.pos_m, others=others)
+                                            joystick_pos_m=np.array(self.state.pos_m),
+                                            others=others)
         # a decoded SimTruth and the model's state are checked already
         return PilotObservation.trusted(
             position_world_m=truth.position_world_m,
             vel_world_m_s=truth.velocity_world_m_s,
             yaw_rad=truth.yaw_rad,
-            joystick_pos_m=self.state.pos_m,
+            joystick_pos_m=np.array(self.state.pos_m),
             others=others,
         )
 
@@ -435,8 +445,8 @@ class HapticSimNode:
                 for d in devices):
             self.t0_ns = now  # every pilot's clock starts now
         t_s = None if self.t0_ns is None else (now - self.t0_ns) / 1e9
-        dt = 1.0 / cfg.loop_hz if self.last_tick_ns is None else min(
-            max((now - self.last_tick_ns) / 1e9, 1e-5), MAX_DT_S)
+        dt = 1.0 / cfg.loop_hz if self.last_tick_ns is None else tick_dt_s(
+            (now - self.last_tick_ns) / 1e9)
         self.last_tick_ns = now
         period_s = 1.0 / cfg.pilot_hz
         seen: list[OtherVehicle | None] | None = None  # the others, made when a pilot looks
@@ -448,13 +458,13 @@ class HapticSimNode:
                     if seen is None:
                         seen = [o.as_other() for o in devices] if len(devices) > 1 else []
                     others = tuple(o for j, o in enumerate(seen) if j != i and o is not None)
-                    d.force_n = pilot.force(t_s, d.observation(others))
+                    d.force_n = vec3(pilot.force(t_s, d.observation(others)), "pilot_force_n")
                     due = d.force_due_s + period_s
                     d.force_due_s = due if pilot is d.force_of and due > t_s else t_s + period_s
                     d.force_of = pilot
             else:
-                d.force_n, d.force_of = _ZERO3, None  # let go
-            xi_ref = _ZERO3 if d.host_quiet else d.xi_ref  # hold, then servo to 0
+                d.force_n, d.force_of = ZERO3, None  # let go
+            xi_ref = ZERO3 if d.host_quiet else d.xi_ref  # hold, then servo to 0
             d.state = step(d.state, xi_ref, d.force_n, dt, d.joystick)
             if d.endpoint.send(d.seq, now, d.state.pos_m, d.state.force_meas_n):
                 d.seq += 1

@@ -31,7 +31,7 @@ def run(state: JoystickState, ref: ArrayLike, force: ArrayLike, n: int,
 def test_rest_stays_at_rest() -> None:
     """No force and a zero reference keep the handle still."""
     s, _ = run(initial_state(P), [0, 0, 0], [0, 0, 0], 500)
-    assert np.all(s.pos_m == 0) and np.all(s.force_meas_n == 0)
+    assert s.pos_m == (0.0, 0.0, 0.0) and s.force_meas_n == (0.0, 0.0, 0.0)
     assert s.t_s == pytest.approx(0.5)
 
 
@@ -108,29 +108,30 @@ def test_bad_inputs_and_params_are_rejected() -> None:
     with pytest.raises(ValueError, match="workspace_m"):
         JoystickParams(workspace_m=(0.05, -0.05, 0.05))
     with pytest.raises(ValueError, match="pos_m"):
-        JoystickState(pos_m=np.array([0.0, math.inf, 0.0]))
+        JoystickState(pos_m=(0.0, math.inf, 0.0))
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
-def test_float64_arrays_take_the_fast_path_with_the_same_checks(bad: float) -> None:
-    """float64 3-vectors (the 1 kHz path) step exactly as lists do, and non-finite ones
-    are refused naming the argument."""
+def test_float_tuples_take_the_fast_path_with_the_same_checks(bad: float) -> None:
+    """Tuples of 3 floats (the 1 kHz path) step exactly as lists and float64 arrays do, the
+    state is 3 floats per field, and non-finite inputs are refused naming the argument."""
     s = initial_state(P)
     ref, force = [0.01, -0.02, 0.0], [1.5, 0.0, -2.0]
-    a = step(s, np.array(ref), np.array(force), DT, P)
-    b = step(s, ref, force, DT, P)
-    for name in ("pos_m", "vel_m_s", "hand_pos_m", "force_meas_n", "servo_force_n"):
-        assert np.array_equal(getattr(a, name), getattr(b, name))
-        assert getattr(a, name).dtype == np.float64
-    assert a.t_s == b.t_s
-    with pytest.raises(ValueError, match="pilot_force_n"):
-        step(s, np.zeros(3), np.array([0.0, bad, 0.0]), DT, P)
-    with pytest.raises(ValueError, match="xi_ref_m"):
-        step(s, np.array([bad, 0.0, 0.0]), np.zeros(3), DT, P)
+    a = step(s, tuple(ref), tuple(force), DT, P)
+    for b in (step(s, ref, force, DT, P), step(s, np.array(ref), np.array(force), DT, P)):
+        for name in ("pos_m", "vel_m_s", "hand_pos_m", "force_meas_n", "servo_force_n"):
+            assert getattr(a, name) == getattr(b, name)
+            assert all(type(v) is float for v in getattr(a, name))
+        assert a.t_s == b.t_s
+    for wrong in ((0.0, bad, 0.0), np.array([0.0, bad, 0.0]), [0.0, bad, 0.0]):
+        with pytest.raises(ValueError, match="pilot_force_n"):
+            step(s, (0.0, 0.0, 0.0), wrong, DT, P)
+        with pytest.raises(ValueError, match="xi_ref_m"):
+            step(s, wrong, (0.0, 0.0, 0.0), DT, P)
 
 
 def test_a_diverging_step_is_refused_naming_the_field() -> None:
     """A step whose result is not finite raises ValueError, as JoystickState itself does."""
-    s = JoystickState(hand_pos_m=np.array([1e308, 0.0, 0.0]))  # the hand spring overflows
+    s = JoystickState(hand_pos_m=(1e308, 0.0, 0.0))  # the hand spring overflows
     with pytest.raises(ValueError, match="must be 3 finite numbers"):
         step(s, np.zeros(3), np.zeros(3), DT, P)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from dkb_common.config import ConfigError, config_from_dict
+from dkb_common.sim.haptic_model import Vec3
 from dkb_common.sim.pilot import (
     ConstantPush,
     PilotObservation,
@@ -151,7 +152,7 @@ class FakeEndpoint:
         self.commands = self.bad_datagrams = self.old_datagrams = 0
         self.samples_sent = self.send_errors = 0
         self.inbox: list[HapticCommand] = []
-        self.sent: list[tuple[np.ndarray, np.ndarray]] = []
+        self.sent: list[tuple[Vec3, Vec3]] = []
 
     def poll(self) -> HapticCommand | None:
         if not self.inbox:
@@ -160,10 +161,10 @@ class FakeEndpoint:
         self.commands += 1
         return self.inbox.pop(0)
 
-    def send(self, seq: int, t_ns: int, pos: np.ndarray, force: np.ndarray) -> bool:
+    def send(self, seq: int, t_ns: int, pos: Vec3, force: Vec3) -> bool:
         if self.peer is None:
             return False
-        self.sent.append((pos.copy(), force.copy()))
+        self.sent.append((pos, force))
         self.samples_sent += 1
         return True
 
@@ -221,7 +222,7 @@ def _node(cfg: HapticSimConfig) -> tuple[HapticSimNode, FakeService, dict[str, F
 
 def _hello(eps: dict[str, FakeEndpoint], *names: str) -> None:
     for n in names:
-        eps[n].inbox.append(HapticCommand(seq=0, stamp_ns=0, servo_ref_m=np.zeros(3)))
+        eps[n].inbox.append(HapticCommand(seq=0, stamp_ns=0, servo_ref_m=(0.0, 0.0, 0.0)))
 
 
 def _run(node: HapticSimNode, t0_ns: int, seconds: float, hz: float = 1000.0) -> int:
@@ -359,7 +360,7 @@ def test_pilot_decides_at_pilot_hz_and_holds_between(pilot_hz: float, calls: int
     assert node.devices[0].force_n[0] == calls  # the last force given, held
     assert svc.pilot["world"](_command("push", force_n=np.array([0.0, 2.0, 0.0]))).accepted
     node.tick(t)
-    assert node.devices[0].force_n.tolist() == [0.0, 2.0, 0.0]
+    assert node.devices[0].force_n == (0.0, 2.0, 0.0)
 
 
 def test_pilot_hz_checked() -> None:
