@@ -42,6 +42,7 @@ from services.common.clock import MONOTONIC, Clock
 from services.common.lifecycle import Link, LinkBase
 
 log = logging.getLogger(__name__)
+RX_WAIT_S = 0.1  # the receive thread's longest wait for the port
 
 
 def load_mavutil() -> ModuleType:
@@ -54,6 +55,19 @@ def load_mavutil() -> ModuleType:
         mavutil.set_dialect("common")
     module: ModuleType = mavutil
     return module
+
+
+def next_message(conn: Any) -> Any:
+    """The next message (or BAD_DATA) on a pymavlink connection, None when none is complete.
+
+    mavutil's recv_msg without its post_message: the per-system store of every message (two
+    copies of each DISTANCE_SENSOR, keyed by its instance) and the loss counts, which this
+    link does not use.
+    """
+    data = conn.recv(conn.mav.bytes_needed())
+    if data and conn.first_byte:
+        conn.auto_mavlink_version(data)
+    return conn.mav.parse_char(data)
 
 
 # ---------------------------------------------------------------- the link
@@ -341,7 +355,10 @@ class MavlinkLink(MavlinkPort):
         conn = self._conn
         while not self.stopping.is_set():
             try:
-                msg = conn.recv_match(blocking=True, timeout=0.1)
+                msg = next_message(conn)
+                if msg is None:  # wait for the port, at most RX_WAIT_S to see the stop event
+                    conn.select(RX_WAIT_S)
+                    continue
             except (OSError, ValueError) as e:
                 if self.stopping.is_set():
                     return  # the port was closed under the read
@@ -350,8 +367,7 @@ class MavlinkLink(MavlinkPort):
                     self._stats.malformed += 1
                 self.stopping.wait(0.1)
                 continue
-            if msg is not None:
-                self._handle(msg)
+            self._handle(msg)
 
     def _handle(self, msg: Any) -> None:
         recv_ns = self._clock.now_ns()
