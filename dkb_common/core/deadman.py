@@ -197,11 +197,12 @@ def limit_rise(last_m_s: Vec3, new_m_s: Vec3, dt_s: float, a_max_m_s2: float) ->
 
 def limit_speed(v_m_s: Vec3, cap_m_s: float) -> Vec3:
     """`v_m_s` scaled down to speed `cap_m_s` if faster (the direction kept)."""
-    speed = math.sqrt(sum(c * c for c in v_m_s))
+    x, y, z = v_m_s
+    speed = math.sqrt(x * x + y * y + z * z)
     if speed <= cap_m_s:
         return v_m_s
     s = max(0.0, cap_m_s) / speed
-    return (v_m_s[0] * s, v_m_s[1] * s, v_m_s[2] * s)
+    return (x * s, y * s, z * s)
 
 
 def rise_cap_m_s(sent: Sequence[tuple[int, float]], now_ns: int, a_max_m_s2: float,

@@ -21,8 +21,6 @@ import math
 from dataclasses import dataclass
 from enum import StrEnum
 
-import numpy as np
-
 from dkb_common.core import dkb_math
 from dkb_common.core.boundary_fusion import FUTURE_MARGIN_MS, HeldScans
 from dkb_common.core.field import RangeField
@@ -104,12 +102,8 @@ class GuardResult:
 
 def _admissible(v: Vec3, field: RangeField, params: DKBParams, v_max_m_s: float | None) -> Vec3:
     """The core's admissible velocity (strict mode): the rule the base's boundary applies."""
-    fn = getattr(dkb_math, "admissible_velocity", None)
-    if fn is not None:
-        w = fn(np.array(v), field, params, v_max_m_s=v_max_m_s)
-    else:  # the same rule through the servo reference, k2 = 1
-        w = dkb_math.servo_reference(np.array(v), field, dataclasses.replace(params, k2=1.0))
-    return float(w[0]), float(w[1]), float(w[2])
+    x, y, z = dkb_math.admissible_velocity(v, field, params, v_max_m_s=v_max_m_s).tolist()
+    return x, y, z
 
 
 def _dot(a: Vec3, b: tuple[float, ...]) -> float:
@@ -132,6 +126,11 @@ def _step_limit(v: Vec3, p: Vec3, rows: tuple[tuple[float, float, float, float],
     return max(0.0, t)
 
 
+def strict_params(params: DKBParams) -> DKBParams:
+    """`params` in strict mode: the guard's rule, whatever mode the boundary's table names."""
+    return params if params.mode == "strict" else dataclasses.replace(params, mode="strict")
+
+
 def guard(
     v_sp: Vec3, field: RangeField | None, params: DKBParams, *, v_max_m_s: float | None = None
 ) -> GuardResult:
@@ -145,7 +144,7 @@ def guard(
     if field is None:
         speed = math.sqrt(_dot(v_sp, v_sp))
         return GuardResult(velocity_m_s=ZERO, cut_m_s=speed, reason=GuardReason.NO_FRESH_SCAN)
-    strict = params if params.mode == "strict" else dataclasses.replace(params, mode="strict")
+    strict = strict_params(params)
     p = _admissible(v_sp, field, strict, v_max_m_s)
     if max(abs(p[i] - v_sp[i]) for i in range(3)) <= TOL_M_S:
         return GuardResult(velocity_m_s=v_sp)

@@ -29,7 +29,18 @@ F64 = npt.NDArray[np.float64]
 
 def _rot_y(theta: float) -> F64:
     c, s = math.cos(theta), math.sin(theta)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    return _frozen(np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]))
+
+
+def _frozen(a: F64) -> F64:
+    a.setflags(write=False)
+    return a
+
+
+# the mountings, made once: every sample of a sensor shares its (read-only) rotation
+_LEVEL = _frozen(np.eye(3))
+_UP = _rot_y(-math.pi / 2.0)  # x -> +z
+_DOWN = _rot_y(math.pi / 2.0)  # x -> -z
 
 
 def sonar_geometry(orientation: int) -> tuple[float, F64] | None:
@@ -37,16 +48,17 @@ def sonar_geometry(orientation: int) -> tuple[float, F64] | None:
 
     The ray is rotation @ (cos az, sin az, 0). Yaw orientations turn clockwise (FRD), so
     ROTATION_YAW_90 (right) is -pi/2 and ROTATION_YAW_180 is pi. None: no defined direction.
+    The rotation is read-only.
     """
     if MAV_SENSOR_ROTATION_NONE <= orientation <= MAV_SENSOR_ROTATION_YAW_315:
         az = -orientation * math.pi / 4.0
-        return (az + 2.0 * math.pi if az <= -math.pi else az), np.eye(3)
+        return (az + 2.0 * math.pi if az <= -math.pi else az), _LEVEL
     if orientation == MAV_SENSOR_ROTATION_PITCH_180:
-        return math.pi, np.eye(3)
+        return math.pi, _LEVEL
     if orientation == MAV_SENSOR_ROTATION_PITCH_90:
-        return 0.0, _rot_y(-math.pi / 2.0)  # x -> +z (up)
+        return 0.0, _UP
     if orientation == MAV_SENSOR_ROTATION_PITCH_270:
-        return 0.0, _rot_y(math.pi / 2.0)  # x -> -z (down)
+        return 0.0, _DOWN
     return None
 
 

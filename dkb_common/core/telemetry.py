@@ -66,7 +66,9 @@ def telemetry_step(
 ) -> tuple[TelemetryState, bool]:
     """The next state and whether to publish a VehicleState of (lp, att) now."""
     ok = link_ok(info, lp, now_ns, timeout_ms)
-    state = replace(state, link=next_link_state(state.link, ok), link_ok=ok)
+    link = next_link_state(state.link, ok)
+    if link is not state.link or ok != state.link_ok:
+        state = replace(state, link=link, link_ok=ok)
     if lp is None or att is None:
         return state, False
     if lp.recv_ns == state.last_stamp_ns:

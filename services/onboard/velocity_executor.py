@@ -56,7 +56,7 @@ from dkb_common.core.engage import (
     engage_step,
 )
 from dkb_common.core.frames import Vec3
-from dkb_common.core.guard import NO_VIEW, GuardView, guard, guard_view
+from dkb_common.core.guard import NO_VIEW, GuardView, guard, guard_view, strict_params
 from dkb_common.core.rangefinder import SonarConfig, find_sonar, sonar_scan
 from dkb_common.core.telemetry import TelemetryState, link_ok, telemetry_step, vehicle_state
 from dkb_common.protocols.mavlink import DistanceSample, LinkSample
@@ -236,7 +236,8 @@ class OnboardGuard:
 
     def __init__(self, cfg: VelocityExecutorConfig, source: str, rep: Reporting) -> None:
         self.on = cfg.guard
-        self.params = cfg.dkb.params()
+        # made once: a field keeps the constraints of the params object last asked for
+        self.params = strict_params(cfg.dkb.params())
         self.stale_ms = SCAN.stale_ms()  # the scan topic's fresh limit
         self._source = source
         self._rep = rep

@@ -19,6 +19,7 @@ from dkb_common.core.guard import (
     fresh_scans,
     guard,
     guard_view,
+    strict_params,
 )
 from dkb_common.core.params import DKBParams
 from dkb_common.wire.messages import RangeScan
@@ -84,6 +85,13 @@ def test_guard_is_the_base_rule_in_strict_mode() -> None:
     want = servo_reference(v, WALL_07, PARAMS)
     paper = DKBParams(k1=1.0, k2=1.0, v_max=0.5, d_sf=0.6, d_th=1.0, mode="paper")
     assert guard(v, WALL_07, paper).velocity_m_s == pytest.approx(tuple(want), abs=1e-9)
+
+
+def test_strict_params() -> None:
+    """A strict table is the guard's as it is (the same object); a paper one turns strict."""
+    assert strict_params(PARAMS) is PARAMS
+    paper = DKBParams(k1=1.0, k2=1.0, v_max=0.5, d_sf=0.6, d_th=1.0, mode="paper")
+    assert strict_params(paper) == DKBParams(k1=1.0, k2=1.0, v_max=0.5, d_sf=0.6, d_th=1.0)
 
 
 def test_inside_d_sf_moving_in_is_only_slowed() -> None:

@@ -30,6 +30,7 @@ def test_sonar_geometry_pitch_rotations(orientation: int, axis: tuple[float, ...
     geometry = sonar_geometry(orientation)
     assert geometry is not None
     assert geometry[1] @ np.array([1.0, 0.0, 0.0]) == pytest.approx(axis)
+    assert not geometry[1].flags.writeable  # one rotation shared by every sample
 
 
 @pytest.mark.parametrize("orientation", [8, 23, 26, 100, -1])

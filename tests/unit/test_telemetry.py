@@ -86,6 +86,13 @@ def test_each_sample_once_and_repeats_while_lost() -> None:
         assert s.link_ok is (link is LinkState.OK)
 
 
+def test_a_step_with_nothing_new_keeps_the_state() -> None:
+    """The link unchanged and no new sample: the same state object (no copy per tick)."""
+    s, _ = telemetry_step(TelemetryState(), hb(1000), lp(1000), att(1000), 1000 * MS, TIMEOUT_MS)
+    again, due = telemetry_step(s, hb(1000), lp(1000), att(1000), 1020 * MS, TIMEOUT_MS)
+    assert again is s and not due
+
+
 def test_vehicle_state_frames() -> None:
     """World NWU velocity turned into the body frame by the yaw; mode and arming from HEARTBEAT."""
     msg = vehicle_state(lp(5), att(5), hb(4), link_ok=True, source="v1/velocity_executor", seq=9)
