@@ -138,6 +138,9 @@ class VelocityCommand:
     active: bool  # False: holding (zero velocity)
 
 
+HOLD = VelocityCommand(v_world_m_s=(0.0, 0.0, 0.0), yaw_rate_rad_s=0.0, active=False)
+
+
 class Autopilot:
     """Mode, arming and set-point handling of one emulated flight controller."""
 
@@ -150,8 +153,8 @@ class Autopilot:
         self.accepted_setpoints = 0
         self.rejected_setpoints = 0
         self.rejected_by_reason: dict[SetpointVerdict, int] = {}
-        self._sp_v: Vec3 = (0.0, 0.0, 0.0)
-        self._sp_r = 0.0
+        # the newest accepted set point as the command it gives (tick runs at the physics rate)
+        self._sp = VelocityCommand(v_world_m_s=(0.0, 0.0, 0.0), yaw_rate_rad_s=0.0, active=True)
         self._last_sp_ns: int | None = None
         self._stream_start_ns: int | None = None
 
@@ -220,7 +223,8 @@ class Autopilot:
         if self._last_sp_ns is None or now_ns - self._last_sp_ns >= max_gap_ns:
             self._stream_start_ns = now_ns
         self._last_sp_ns = now_ns
-        self._sp_v, self._sp_r = position_target_to_world(sp, yaw_rad)
+        v, yaw_rate = position_target_to_world(sp, yaw_rad)
+        self._sp = VelocityCommand(v_world_m_s=v, yaw_rate_rad_s=yaw_rate, active=True)
         return verdict
 
     def tick(self, now_ns: int) -> VelocityCommand:
@@ -232,5 +236,5 @@ class Autopilot:
             self.mode = self.params.px4_loss_mode
             in_velocity_mode = False
         if self.armed and in_velocity_mode and fresh:
-            return VelocityCommand(v_world_m_s=self._sp_v, yaw_rate_rad_s=self._sp_r, active=True)
-        return VelocityCommand(v_world_m_s=(0.0, 0.0, 0.0), yaw_rate_rad_s=0.0, active=False)
+            return self._sp
+        return HOLD

@@ -19,6 +19,8 @@ from dkb_common.core.frames import (
 )
 from dkb_common.core.frames import check_vec3 as _check_vec3
 
+_isfinite = math.isfinite
+
 
 @dataclass(frozen=True, kw_only=True)
 class VehicleModelParams:
@@ -51,53 +53,24 @@ class TrueState:
     accel_m_s2: Vec3 = field(default=ZERO3)
 
     def __post_init__(self) -> None:
-        _check_vec3("position_m", self.position_m)
-        _check_vec3("velocity_m_s", self.velocity_m_s)
-        _check_vec3("accel_m_s2", self.accel_m_s2)
+        for name in ("position_m", "velocity_m_s", "accel_m_s2"):
+            v = getattr(self, name)
+            if not _finite3(v):
+                _check_vec3(name, v)
         if not math.isfinite(self.yaw_rad):
             raise ValueError(f"yaw_rad: non-finite {self.yaw_rad!r}")
         if not math.isfinite(self.yaw_rate_rad_s):
             raise ValueError(f"yaw_rate_rad_s: non-finite {self.yaw_rate_rad_s!r}")
 
 
+def _finite3(v: Vec3) -> bool:
+    """Whether v is 3 finite numbers (the quick check; check_vec3 says what is wrong)."""
+    return len(v) == 3 and _isfinite(v[0]) and _isfinite(v[1]) and _isfinite(v[2])
 
 
-def _lag_step(
-    x: float, x_cmd: float, dt_s: float, tau_s: float, rate_max: float
-) -> tuple[float, float]:
-    """One scalar lag step -> (new value, integral over the step)."""
-    vec, integ = _lag_step_vec((x,), (x_cmd,), dt_s, tau_s, rate_max)
-    return vec[0], integ[0]
-
-
-def _lag_step_vec(
-    x: tuple[float, ...],
-    x_cmd: tuple[float, ...],
-    dt_s: float,
-    tau_s: float,
-    rate_max: float,
-) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """First-order lag with a rate limit on the vector norm -> (new value, integral).
-
-    Unlimited: exact solution x_cmd + (x - x_cmd) e^(-dt/tau) and its exact integral.
-    Limited: constant rate over the step (trapezoidal integral, exact for that case).
-    """
-    err = tuple(c - v for v, c in zip(x, x_cmd, strict=True))
-    decay = math.exp(-dt_s / tau_s) if tau_s > 0.0 else 0.0
-    dx = tuple(e * (1.0 - decay) for e in err)
-    norm = math.sqrt(sum(d * d for d in dx))
-    limit = rate_max * dt_s
-    if norm > limit:
-        dx = tuple(d * limit / norm for d in dx)
-        new = tuple(v + d for v, d in zip(x, dx, strict=True))
-        integ = tuple(0.5 * (v + n) * dt_s for v, n in zip(x, new, strict=True))
-        return new, integ
-    new = tuple(v + d for v, d in zip(x, dx, strict=True))
-    # integral of x_cmd - err e^(-t/tau) over [0, dt]
-    integ = tuple(
-        c * dt_s - e * tau_s * (1.0 - decay) for c, e in zip(x_cmd, err, strict=True)
-    )
-    return new, integ
+def _decay(dt_s: float, tau_s: float) -> float:
+    """e^(-dt/tau): what is left of a lag's error after dt_s (0 without a lag)."""
+    return math.exp(-dt_s / tau_s) if tau_s > 0.0 else 0.0
 
 
 def step(
@@ -111,26 +84,57 @@ def step(
 
     eq. 1: x' = v, m v' = f, where f / m is the velocity controller's acceleration
     (v_cmd - v) / tau, bounded in norm by a_max. Yaw: psi' = r, r lags r_cmd by yaw_tau.
+
+    Each lag is a first-order lag with a bound on the rate (the norm, for the velocity):
+    unlimited, the exact solution cmd + (x - cmd) e^(-dt/tau) and its exact integral;
+    limited, a constant rate over the step (trapezoidal integral, exact for that case).
+    Written out per component: this runs at the physics rate for every vehicle.
     """
     if not (math.isfinite(dt_s) and dt_s > 0.0):
         raise ValueError(f"dt_s: must be finite and > 0, got {dt_s!r}")
-    _check_vec3("v_cmd_world_m_s", v_cmd_world_m_s)
+    if not _finite3(v_cmd_world_m_s):
+        _check_vec3("v_cmd_world_m_s", v_cmd_world_m_s)
     if not math.isfinite(yaw_rate_cmd):
         raise ValueError(f"yaw_rate_cmd: non-finite {yaw_rate_cmd!r}")
-    v_new, dx = _lag_step_vec(
-        state.velocity_m_s, v_cmd_world_m_s, dt_s, params.tau_s, params.a_max_m_s2
-    )
-    r_new, dpsi = _lag_step(
-        state.yaw_rate_rad_s, yaw_rate_cmd, dt_s, params.yaw_tau_s, params.yaw_acc_max_rad_s2
-    )
-    p = state.position_m
-    accel = tuple((n - v) / dt_s for v, n in zip(state.velocity_m_s, v_new, strict=True))
+    vx, vy, vz = state.velocity_m_s
+    cx, cy, cz = v_cmd_world_m_s
+    ex, ey, ez = cx - vx, cy - vy, cz - vz
+    tau = params.tau_s
+    gain = 1.0 - _decay(dt_s, tau)
+    dvx, dvy, dvz = ex * gain, ey * gain, ez * gain
+    norm = math.sqrt(dvx * dvx + dvy * dvy + dvz * dvz)
+    limit = params.a_max_m_s2 * dt_s
+    if norm > limit:
+        dvx, dvy, dvz = dvx * limit / norm, dvy * limit / norm, dvz * limit / norm
+        nx, ny, nz = vx + dvx, vy + dvy, vz + dvz
+        ix, iy, iz = 0.5 * (vx + nx) * dt_s, 0.5 * (vy + ny) * dt_s, 0.5 * (vz + nz) * dt_s
+    else:
+        nx, ny, nz = vx + dvx, vy + dvy, vz + dvz
+        # integral of cmd - err e^(-t/tau) over [0, dt]
+        ix = cx * dt_s - ex * tau * gain
+        iy = cy * dt_s - ey * tau * gain
+        iz = cz * dt_s - ez * tau * gain
+    r = state.yaw_rate_rad_s
+    er = yaw_rate_cmd - r
+    yaw_tau = params.yaw_tau_s
+    yaw_gain = 1.0 - _decay(dt_s, yaw_tau)
+    dr = er * yaw_gain
+    yaw_limit = params.yaw_acc_max_rad_s2 * dt_s
+    yaw_norm = math.sqrt(dr * dr)
+    if yaw_norm > yaw_limit:
+        dr = dr * yaw_limit / yaw_norm
+        r_new = r + dr
+        dpsi = 0.5 * (r + r_new) * dt_s
+    else:
+        r_new = r + dr
+        dpsi = yaw_rate_cmd * dt_s - er * yaw_tau * yaw_gain
+    px, py, pz = state.position_m
     return TrueState(
-        position_m=(p[0] + dx[0], p[1] + dx[1], p[2] + dx[2]),
-        velocity_m_s=(v_new[0], v_new[1], v_new[2]),
+        position_m=(px + ix, py + iy, pz + iz),
+        velocity_m_s=(nx, ny, nz),
         yaw_rad=wrap_angle(state.yaw_rad + dpsi),
         yaw_rate_rad_s=r_new,
-        accel_m_s2=(accel[0], accel[1], accel[2]),
+        accel_m_s2=((nx - vx) / dt_s, (ny - vy) / dt_s, (nz - vz) / dt_s),
     )
 
 

@@ -33,6 +33,7 @@ from dkb_common.protocols.mavlink import (
     decode_do_set_mode,
 )
 from dkb_common.sim.autopilot import (
+    HOLD,
     Autopilot,
     AutopilotParams,
     PositionTargetLocalNed,
@@ -164,12 +165,16 @@ class AutopilotEmulator(MavlinkPort):
         self._on_step = on_step
         self._lock = threading.Lock()
         self._autopilot = Autopilot(config.autopilot)
-        self._command = VelocityCommand(v_world_m_s=(0.0, 0.0, 0.0), yaw_rate_rad_s=0.0,
-                                        active=False)
+        self._command: VelocityCommand = HOLD
         self._state = TrueState(
             position_m=config.initial_position_m, yaw_rad=config.initial_yaw_rad
         )
         self._dt_ns = round(1e9 / config.physics_rate_hz)
+        self._dt_s = self._dt_ns / 1e9
+        # the periods of the heartbeat, the telemetry and each rangefinder
+        self._hb_ns = round(1e9 / config.heartbeat_rate_hz)
+        self._tel_ns = round(1e9 / config.telemetry_rate_hz)
+        self._ds_ns = [round(1e9 / ds.rate_hz) for ds in config.distance_sensors]
         self._boot_ns = clock.now_ns()
         self._sim_ns = self._boot_ns
         self._steps = 0
@@ -260,17 +265,15 @@ class AutopilotEmulator(MavlinkPort):
     def _advance(self, now_ns: int) -> list[tuple[int, TrueState]]:
         """Run fixed-dt physics steps up to now_ns (under the lock)."""
         done: list[tuple[int, TrueState]] = []
+        dt_ns, dt_s, params = self._dt_ns, self._dt_s, self.config.vehicle
         if now_ns - self._sim_ns > 1_000_000_000:
             # the clock jumped (paused process): skip ahead rather than replay
-            self._sim_ns = now_ns - self._dt_ns
-        dt_s = self._dt_ns / 1e9
-        while self._sim_ns + self._dt_ns <= now_ns:
-            self._sim_ns += self._dt_ns
+            self._sim_ns = now_ns - dt_ns
+        while self._sim_ns + dt_ns <= now_ns:
+            self._sim_ns += dt_ns
             cmd = self._autopilot.tick(self._sim_ns)
             self._command = cmd
-            self._state = step(
-                self._state, cmd.v_world_m_s, cmd.yaw_rate_rad_s, dt_s, self.config.vehicle
-            )
+            self._state = step(self._state, cmd.v_world_m_s, cmd.yaw_rate_rad_s, dt_s, params)
             self._steps += 1
             done.append((self._sim_ns, self._state))
         return done
@@ -287,22 +290,21 @@ class AutopilotEmulator(MavlinkPort):
 
     def send_due(self, now_ns: int) -> None:
         """Send the heartbeat, telemetry and rangefinder readings that are due at now_ns."""
-        cfg = self.config
+        beat = now_ns >= self._next_hb
         with self._lock:
             state = self._state
             mode = (self._autopilot.base_mode, self._autopilot.custom_mode,
-                    self._autopilot.armed)
+                    self._autopilot.armed) if beat else None
         try:
-            if now_ns >= self._next_hb:
-                self._next_hb = max(self._next_hb + round(1e9 / cfg.heartbeat_rate_hz), now_ns)
+            if mode is not None:
+                self._next_hb = max(self._next_hb + self._hb_ns, now_ns)
                 self._send_heartbeat(*mode)
             if now_ns >= self._next_tel:
-                self._next_tel = max(self._next_tel + round(1e9 / cfg.telemetry_rate_hz),
-                                     now_ns)
+                self._next_tel = max(self._next_tel + self._tel_ns, now_ns)
                 self._send_telemetry(now_ns, state)
-            for k, ds in enumerate(cfg.distance_sensors):
+            for k, ds in enumerate(self.config.distance_sensors):
                 if now_ns >= self._next_ds[k]:
-                    self._next_ds[k] = max(self._next_ds[k] + round(1e9 / ds.rate_hz), now_ns)
+                    self._next_ds[k] = max(self._next_ds[k] + self._ds_ns[k], now_ns)
                     self._send_distance(now_ns, state, ds)
         except OSError as e:
             if not self.stopping.is_set():  # else the port was closed under the send
