@@ -28,8 +28,10 @@ Vec3 = tuple[float, float, float]
 # Obstacles are inflated by this much for ray casting only, so that rays along a face hit and
 # no 0 * inf products appear for origins exactly on a face plane.
 _RAY_EPS_M = 1e-9
+# Up to this many ray-box pairs (a rangefinder's beam), every axis of every pair at once.
+_FUSED_MAX_PAIRS = 2_048
 # Above this many ray-box pairs, one box at a time (cache-friendly) beats all boxes at once.
-_BLOCKED_MAX_PAIRS = 40_000
+_DENSE_MAX_PAIRS = 40_000
 _WALL_OPTIONS = ("none", "sides", "all")
 SHIPPED_WORLDS = ("A", "B", "wall", "room", "lane", "B_long")
 
@@ -130,6 +132,8 @@ class World:
     ceiling_z_m: float | None = None  # solid above this height; None: no ceiling
     _lo: FloatArray = field(init=False, repr=False, compare=False)
     _hi: FloatArray = field(init=False, repr=False, compare=False)
+    _lo_ray: FloatArray = field(init=False, repr=False, compare=False)  # inflated by _RAY_EPS_M
+    _hi_ray: FloatArray = field(init=False, repr=False, compare=False)
     _cyl: FloatArray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -163,6 +167,8 @@ class World:
         ).reshape(-1, 5)
         object.__setattr__(self, "_lo", b_lo)
         object.__setattr__(self, "_hi", b_hi)
+        object.__setattr__(self, "_lo_ray", b_lo - _RAY_EPS_M)
+        object.__setattr__(self, "_hi_ray", b_hi + _RAY_EPS_M)
         object.__setattr__(self, "_cyl", cyl)
 
     # ------------------------------------------------------------------ ray casting
@@ -180,23 +186,25 @@ class World:
             d = d.reshape(1, -1)
         if d.ndim != 2 or d.shape[1] != 3:
             raise ValueError(f"directions must have shape (N, 3), got {d.shape}")
-        dt = np.ascontiguousarray(d.T)  # (3, N): rows are contiguous, which numpy loops like
-        norms = np.sqrt(dt[0] * dt[0] + dt[1] * dt[1] + dt[2] * dt[2])
-        if not np.all(np.isfinite(norms) & (norms > 0)):
+        # (3, N): rows are contiguous, which numpy loops like; a copy, normalised below
+        dt = np.array(d.T, order="C")
+        x, y, z = dt
+        norms = np.sqrt(x * x + y * y + z * z)
+        if not (np.isfinite(norms) & (norms > 0)).all():
             raise ValueError("directions must be finite and non-zero")
         dt /= norms
         o = np.asarray(origins, dtype=np.float64)
         n = dt.shape[1]
         if o.shape not in ((3,), (n, 3)):
             raise ValueError(f"origins must have shape (3,) or ({n}, 3), got {o.shape}")
-        if not np.all(np.isfinite(o)):
+        if not np.isfinite(o).all():
             raise ValueError("origins must be finite")
         if not max_range_m > 0:
             raise ValueError(f"max_range_m must be > 0, got {max_range_m!r}")
         ot = o if o.ndim == 1 else np.ascontiguousarray(o.T)
         planes = None if self.floor_z_m is None and self.ceiling_z_m is None else (
             self._ray_planes(ot[2], dt[2]))
-        ranges = np.full(n, np.inf)
+        ranges = None
         if len(self.boxes):
             if o.ndim == 1:
                 # a box farther from the origin than every ray's floor or ceiling cannot be
@@ -205,44 +213,50 @@ class World:
                                                                float(planes.max()))
                 ranges = self._raycast_boxes_one_origin(o, dt, reach)
             else:
-                ranges = _slab_sided(o, dt.T, self._lo - _RAY_EPS_M, self._hi + _RAY_EPS_M)
+                ranges = _slab_dense(ot, dt, self._lo_ray, self._hi_ray)
         for row in self._cyl:
-            np.minimum(ranges, _ray_cylinder(ot, dt, row), out=ranges)
+            t = _ray_cylinder(ot, dt, row)
+            ranges = t if ranges is None else np.minimum(ranges, t, out=ranges)
         if planes is not None:
-            np.minimum(ranges, planes, out=ranges)
+            ranges = planes if ranges is None else np.minimum(ranges, planes, out=ranges)
+        if ranges is None:
+            return np.full(n, np.inf)
         ranges[ranges > max_range_m] = np.inf
         return ranges
 
     def _ray_planes(self, oz: FloatArray | float, dz: FloatArray) -> FloatArray:
-        """Distance along unit rays (vertical parts dz) from heights oz to the floor or ceiling."""
+        """Distance along unit rays (vertical parts dz) from heights oz (one, or one per ray)
+        to the floor or ceiling: 0 from on or beyond a plane, inf for a ray not heading to it."""
+        planes = []  # (gap to the plane, > 0 on the free side; each ray's speed towards it)
+        if self.floor_z_m is not None:
+            planes.append((oz - self.floor_z_m, -dz))
+        if self.ceiling_z_m is not None:
+            planes.append((self.ceiling_z_m - oz, dz))
         out = np.full(dz.shape, np.inf)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            if self.floor_z_m is not None:
-                gap = np.asarray(oz, dtype=np.float64) - self.floor_z_m  # > 0 above the floor
-                t = np.where(gap <= 0.0, 0.0, np.where(dz < 0.0, gap / -dz, np.inf))
-                np.minimum(out, t, out=out)
-            if self.ceiling_z_m is not None:
-                gap = self.ceiling_z_m - np.asarray(oz, dtype=np.float64)
-                t = np.where(gap <= 0.0, 0.0, np.where(dz > 0.0, gap / dz, np.inf))
-                np.minimum(out, t, out=out)
+        for gap, towards in planes:
+            t = np.full(dz.shape, np.inf)
+            np.divide(gap, towards, out=t, where=towards > 0.0)
+            np.copyto(t, 0.0, where=gap <= 0.0)
+            np.minimum(out, t, out=out)
         return out
 
     def _raycast_boxes_one_origin(
         self, o: FloatArray, dt: FloatArray, max_range_m: float
     ) -> FloatArray:
         n = dt.shape[1]
-        lo = self._lo - _RAY_EPS_M
-        hi = self._hi + _RAY_EPS_M
+        lo, hi = self._lo_ray, self._hi_ray
         gap = np.maximum(np.maximum(lo - o, o - hi), 0.0)
-        dist = np.sqrt(np.einsum("ij,ij->i", gap, gap))
-        if np.any(dist == 0.0):
+        dist2 = np.einsum("ij,ij->i", gap, gap)
+        if not dist2.all():  # on or inside a box
             return np.zeros(n)
-        keep = dist <= max_range_m
-        lo, hi = lo[keep], hi[keep]
-        if lo.shape[0] == 0:
+        keep = np.sqrt(dist2) <= max_range_m
+        if not keep.any():
             return np.full(n, np.inf)
-        if n * lo.shape[0] <= _BLOCKED_MAX_PAIRS:
-            return _slab_blocked(o[None, :], dt.T, lo, hi)
+        lo, hi = lo[keep], hi[keep]
+        if n * lo.shape[0] <= _FUSED_MAX_PAIRS:
+            return _slab_fused(o, dt, lo, hi)
+        if n * lo.shape[0] <= _DENSE_MAX_PAIRS:
+            return _slab_dense(np.broadcast_to(o[:, None], dt.shape), dt, lo, hi)
         return _slab_per_box(o, dt, lo, hi)
 
     # ------------------------------------------------------------------ distances
@@ -300,14 +314,15 @@ def _points(points: ArrayLike) -> FloatArray:
     p = np.asarray(points, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3:
         raise ValueError(f"points must have shape (M, 3), got {p.shape}")
-    if not np.all(np.isfinite(p)):
+    if not np.isfinite(p).all():
         raise ValueError("points must be finite")
     return p
 
 
-def _flat_axes(o: FloatArray, d: FloatArray, lo: FloatArray,
+def _flat_axes(ot: FloatArray, dt: FloatArray, lo: FloatArray,
                hi: FloatArray) -> tuple[list[int], FloatArray, FloatArray]:
-    """The axes the slab test needs, and the boxes it needs them for.
+    """The axes the slab test needs, and the boxes it needs them for (origins ot and
+    directions dt (3, N)).
 
     Along an axis no ray moves (a level laser's z) the slab test only asks whether a ray's
     origin lies strictly within a box's extent: a box that holds every origin so drops the
@@ -315,91 +330,67 @@ def _flat_axes(o: FloatArray, d: FloatArray, lo: FloatArray,
     only (or one on its face) the axis stays, as the full test decides those exactly.
     """
     axes = [0, 1, 2]
+    moving = np.asarray(dt.any(axis=1)).tolist()
     for k in range(3):
-        if d[:, k].any():
+        if moving[k]:
             continue
-        o_min, o_max = float(o[:, k].min()), float(o[:, k].max())
+        o_min, o_max = float(ot[k].min()), float(ot[k].max())
         inside = (lo[:, k] < o_min) & (o_max < hi[:, k])
-        if np.all(inside | (o_max < lo[:, k]) | (hi[:, k] < o_min)):
+        if (inside | (o_max < lo[:, k]) | (hi[:, k] < o_min)).all():
             axes.remove(k)
             lo, hi = lo[inside], hi[inside]
     return axes, lo, hi
 
 
-def _slab_blocked(o: FloatArray, d: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
-    """Slab method, all boxes at once; o is (1, 3) or (N, 3). Returns entry distances (N,)."""
-    n = d.shape[0]
-    axes, lo, hi = _flat_axes(o, d, lo, hi)
-    if not lo.shape[0]:
-        return np.full(n, np.inf)
-    out = np.empty(n)
-    chunk = max(1, _BLOCKED_MAX_PAIRS // max(1, lo.shape[0]))
+def _slab_fused(o: FloatArray, dt: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    """Slab method from one origin o (3,) outside every box, every axis of every ray dt
+    (3, N) and box at once (a beam's few pairs). Entry distances (N,), _slab_dense's: along
+    an axis no ray moves, the planes lie at +-inf and decide as dropping the axis does."""
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        inv = 1.0 / d
-        for s in range(0, n, chunk):
-            e = min(n, s + chunk)
-            oc = o if o.shape[0] == 1 else o[s:e]
-            tn: FloatArray | None = None
-            tf: FloatArray | None = None
-            for k in axes:
-                iv = inv[s:e, k, None]
-                tn, tf = _slab_narrow(tn, tf, (lo[None, :, k] - oc[:, k, None]) * iv,
-                                      (hi[None, :, k] - oc[:, k, None]) * iv)
-            assert tn is not None and tf is not None
-            # Origin inside a box: tn < 0 <= tf, range 0.
-            hit = (tn <= tf) & (tf >= 0.0)
-            out[s:e] = np.where(hit, np.maximum(tn, 0.0), np.inf).min(axis=1)
-    return out
+        inv = (1.0 / dt)[:, :, None]
+        t1 = (lo.T - o[:, None])[:, None, :] * inv  # (3, N, B)
+        t2 = (hi.T - o[:, None])[:, None, :] * inv
+        tn = np.minimum(t1, t2).max(axis=0)
+        tf = np.maximum(t1, t2, out=t1).min(axis=0)
+        hit = (tn <= tf) & (tf >= 0.0)
+        return np.asarray(np.where(hit, np.maximum(tn, 0.0), np.inf).min(axis=1),
+                          dtype=np.float64)
 
 
 def _slab_narrow(tn: FloatArray | None, tf: FloatArray | None, t1: FloatArray,
                  t2: FloatArray) -> tuple[FloatArray, FloatArray]:
     """The slab method's entry and exit distances (tn, tf) narrowed by one axis's planes at
-    t1 and t2 (in place; None before the first axis)."""
+    t1 and t2 (in place, t1 included; None before the first axis)."""
     if tn is None or tf is None:
-        return np.minimum(t1, t2), np.maximum(t1, t2)
+        return np.minimum(t1, t2), np.maximum(t1, t2, out=t1)
     np.maximum(tn, np.minimum(t1, t2), out=tn)
-    np.minimum(tf, np.maximum(t1, t2), out=tf)
+    np.minimum(tf, np.maximum(t1, t2, out=t1), out=tf)
     return tn, tf
 
 
-def _slab_sided(o: FloatArray, d: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
-    """Slab method from per-ray origins o (N, 3) (a moving laser's), on the (ray, box) pairs
-    a side test leaves: a box wholly beyond every origin along an axis can only be met by
-    the rays heading that way (in a room about half the pairs). Entry distances (N,)."""
-    n = d.shape[0]
-    axes, lo, hi = _flat_axes(o, d, lo, hi)
-    out = np.full(n, np.inf)
+def _slab_dense(ot: FloatArray, dt: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    """Slab method for every (box, ray) pair, one axis at a time over (B, N) arrays whose rows
+    are contiguous; origins ot (3, N), one per ray. Entry distances (N,)."""
+    n = dt.shape[1]
+    axes, lo, hi = _flat_axes(ot, dt, lo, hi)
     if not lo.shape[0]:
-        return out
-    ot = np.ascontiguousarray(o.T)  # (3, N)
-    dt = np.ascontiguousarray(d.T)
-    ok = np.ones((lo.shape[0], n), dtype=bool)
-    for k in axes:
-        ahead = lo[:, k] > ot[k].max()
-        behind = hi[:, k] < ot[k].min()
-        if ahead.any():
-            ok[ahead] &= dt[k] > 0.0
-        if behind.any():
-            ok[behind] &= dt[k] < 0.0
-    boxes, rays = np.nonzero(ok)
-    if not rays.size:
-        return out
-    lo_t, hi_t = np.ascontiguousarray(lo.T), np.ascontiguousarray(hi.T)
+        return np.full(n, np.inf)
+    lo_t, hi_t = lo.T[:, :, None], hi.T[:, :, None]  # (3, B, 1)
     tn: FloatArray | None = None
     tf: FloatArray | None = None
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         inv = 1.0 / dt
         for k in axes:
-            iv = inv[k].take(rays)
-            o_k = ot[k].take(rays)
-            tn, tf = _slab_narrow(tn, tf, (lo_t[k].take(boxes) - o_k) * iv,
-                                  (hi_t[k].take(boxes) - o_k) * iv)
+            t1 = lo_t[k] - ot[k]
+            t1 *= inv[k]
+            t2 = hi_t[k] - ot[k]
+            t2 *= inv[k]
+            tn, tf = _slab_narrow(tn, tf, t1, t2)
     assert tn is not None and tf is not None
     # Origin inside a box: tn < 0 <= tf, range 0.
-    t = np.where((tn <= tf) & (tf >= 0.0), np.maximum(tn, 0.0), np.inf)
-    np.minimum.at(out, rays, t)
-    return out
+    hit = (tn <= tf) & (tf >= 0.0)
+    return np.asarray(np.where(hit, np.maximum(tn, 0.0, out=tn), np.inf).min(axis=0),
+                      dtype=np.float64)
 
 
 def _slab_per_box(o: FloatArray, dt: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:

@@ -314,8 +314,7 @@ def beam_range(
     origin = np.add(state.position_m, body_to_world(offset_body_m, yaw))
     c, s = math.cos(yaw), math.sin(yaw)
     rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    ranges = world.raycast(origin, cone_body @ rot.T, max_m)
-    return float(np.min(ranges))
+    return float(world.raycast(origin, cone_body @ rot.T, max_m).min())
 
 
 def rangefinder_cone(rf: RangefinderConfig) -> npt.NDArray[np.float64]:

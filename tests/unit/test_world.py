@@ -455,3 +455,13 @@ def test_shipped_worlds_have_a_floor() -> None:
     b = load_world("B")
     assert b.clearance([3.45, 2.4, 0.9]) == pytest.approx(0.75)  # the crate, not the floor
     assert b.clearance([3.45, 2.4, 0.7]) == pytest.approx(0.7)  # the floor
+
+
+def test_raycast_leaves_the_directions_as_given() -> None:
+    """A single ray's direction (a (1, 3) array, whose transpose is contiguous) is not
+    normalised in place: the same call twice gives the same range."""
+    world = World(name="w", boxes=(Box((2.0, -1.0, 0.0), (3.0, 1.0, 2.0)),), floor_z_m=0.0)
+    d = np.array([[1.0, 0.3, -0.2]])
+    first = world.raycast((0.0, 0.0, 1.0), d, 10.0)
+    assert d.tolist() == [[1.0, 0.3, -0.2]]
+    assert np.array_equal(world.raycast((0.0, 0.0, 1.0), d, 10.0), first)
