@@ -442,10 +442,12 @@ def m_to_mm_codes(
     """Metres -> what the sensor sends: inf/beyond DMAX -> 1, too near -> 2, nan/negative -> 3."""
     r = np.asarray(ranges_m, dtype=np.float64)
     with np.errstate(invalid="ignore"):
-        mm = np.where(np.isfinite(r), np.round(r * 1000.0), 0.0)
+        finite = np.isfinite(r)
+        r_mm = r * 1000.0
+        mm = np.where(finite, np.round(r_mm), 0.0)
         out = np.clip(mm, 0, 1 << 24).astype(np.int64)
-        out[(r * 1000.0 >= dmax_mm) | (r == np.inf)] = CODE_NO_OBJECT
-        out[np.isfinite(r) & (r >= 0) & (mm < dmin_mm)] = CODE_TOO_NEAR
+        out[r_mm >= dmax_mm] = CODE_NO_OBJECT  # +inf included
+        out[finite & (r >= 0) & (mm < dmin_mm)] = CODE_TOO_NEAR
         out[np.isnan(r) | (r < 0)] = CODE_MEASUREMENT_ERROR
     return out
 
