@@ -80,12 +80,17 @@ def _vec3_numpy(value: ArrayLike, what: str) -> Vec3:
 
 
 def vec3(value: ArrayLike | Vec3, what: str) -> Vec3:
-    """`value` as 3 finite floats, ValueError naming `what` if it is not; a tuple of 3
-    floats (the 1 kHz path) skips numpy."""
+    """`value` as 3 finite floats, ValueError naming `what` if it is not. A tuple of 3
+    floats (the 1 kHz path) and a float64 3-vector (a pilot's force) skip numpy's checks: a
+    nan or inf anywhere makes the sum so."""
     if isinstance(value, tuple) and len(value) == 3:
         x, y, z = value
         if (type(x) is float and type(y) is float and type(z) is float
-                and math.isfinite(x + y + z)):  # a nan or inf anywhere makes the sum so
+                and math.isfinite(x + y + z)):
+            return x, y, z
+    elif isinstance(value, np.ndarray) and value.shape == (3,) and value.dtype == np.float64:
+        x, y, z = value.tolist()
+        if math.isfinite(x + y + z):
             return x, y, z
     return _vec3_numpy(value, what)
 
@@ -142,6 +147,7 @@ def step(
     fmax, m = params.max_servo_force_n, params.mass_kg
     n_sub = max(1, math.ceil(dt_s / params.max_substep_s - 1e-9))
     h = dt_s / n_sub
+    subs, fmin = range(n_sub), -fmax
     # Plain floats per axis, clamps as comparisons: at 1 kHz, numpy's per-call cost on
     # 3-vectors, and even min() and max(), would dominate. The forces of the last sub-step
     # are the state's (n_sub >= 1).
@@ -149,13 +155,14 @@ def step(
     total = 0.0  # of every result: not finite if any one is not
     for lim, r, f_dk, x, v, xh in zip(params.workspace_m, ref, f_d, state.pos_m, state.vel_m_s,
                                       state.hand_pos_m, strict=True):
-        r = -lim if r < -lim else lim if r > lim else r
-        for _ in range(n_sub):
+        lo = -lim
+        r = lo if r < lo else lim if r > lim else r
+        for _ in subs:
             f_spring = k_h * (xh - x)
             vh = (f_dk - f_spring) / k_h_tau_h
             f_m = f_spring + b_h * (vh - v)
             f_sv = k_s * (r - x) - b_s * v
-            f_sv = -fmax if f_sv < -fmax else fmax if f_sv > fmax else f_sv
+            f_sv = fmin if f_sv < fmin else fmax if f_sv > fmax else f_sv
             # Semi-implicit Euler: velocity first, then positions with the new velocity.
             v += h * (f_sv + f_m) / m
             x += h * v
@@ -163,8 +170,8 @@ def step(
             # Hard workspace stops: no penetration, no velocity into the stop.
             if x > lim:
                 x, v = lim, (0.0 if v > 0.0 else v)
-            elif x < -lim:
-                x, v = -lim, (0.0 if v < 0.0 else v)
+            elif x < lo:
+                x, v = lo, (0.0 if v < 0.0 else v)
         axes.append((x, v, xh, f_m, f_sv))
         total += x + v + xh + f_m + f_sv
     t_s = state.t_s + dt_s

@@ -88,11 +88,9 @@ class PilotObservation:
         """An observation of float64 3-vectors already checked finite (a decoded SimTruth,
         the joystick model's state): no checks again, as the 1 kHz loop makes one a tick."""
         out = object.__new__(cls)
-        for name, value in (("position_world_m", position_world_m),
-                            ("vel_world_m_s", vel_world_m_s), ("yaw_rad", yaw_rad),
-                            ("joystick_pos_m", joystick_pos_m), ("joystick_in_contact", False),
-                            ("others", others)):
-            object.__setattr__(out, name, value)
+        vars(out).update(position_world_m=position_world_m, vel_world_m_s=vel_world_m_s,
+                         yaw_rad=yaw_rad, joystick_pos_m=joystick_pos_m,
+                         joystick_in_contact=False, others=others)
         return out
 
     def other(self, name: str) -> OtherVehicle | None:

@@ -19,6 +19,7 @@ and dropped on both sides (`HapticDecodeError` says what was wrong).
 from __future__ import annotations
 
 import math
+import select
 import socket
 import struct
 from collections.abc import Sequence
@@ -49,9 +50,10 @@ class HapticDecodeError(ValueError):
     """A datagram that is not a valid sample or command; the text says what is wrong."""
 
 
-@dataclass(frozen=True, kw_only=True, eq=False)
-class HapticSample:
-    """One device report: end-effector position and measured pilot force (device axes = FLU)."""
+class HapticSample(NamedTuple):
+    """One device report: end-effector position and measured pilot force (device axes = FLU).
+    A NamedTuple, as HapticCommand (the host reads one a millisecond); it holds arrays, so
+    compare fields, not samples."""
 
     seq: int
     stamp_ns: int  # the device's clock
@@ -61,7 +63,7 @@ class HapticSample:
 
 
 class HapticCommand(NamedTuple):
-    """One host command: the servo reference xi_ref (eq. 6). A NamedTuple: the device makes
+    """One host command: the servo reference xi_ref (eq. 6). A NamedTuple: the device takes
     one a millisecond, and a frozen dataclass costs more to make than the decoding."""
 
     seq: int
@@ -178,6 +180,13 @@ def seq_newer(a: int, b: int) -> bool:
     return 0 < d < SEQ_MOD // 2
 
 
+def _queued_poller(sock: socket.socket) -> select.poll:
+    """A poll object that says whether `sock` has a datagram (or an error) queued."""
+    poller = select.poll()
+    poller.register(sock, select.POLLIN)
+    return poller
+
+
 # --------------------------------------------------------------------------- UDP host side
 
 
@@ -229,6 +238,7 @@ class UdpHapticDevice(LinkBase):
             sock.close()
             raise
         self._sock = sock
+        self._queued = _queued_poller(sock)
         self.command(np.zeros(3))
 
     def _close(self) -> None:
@@ -277,6 +287,8 @@ class UdpHapticDevice(LinkBase):
                 self.last_error = f"recv: {e}"
                 break
             self.offer_datagram(data, self.clock.now_ns())
+            if not self._queued.poll(0):  # drained: cheaper than a recvfrom raising
+                break
         return self._latest
 
     def command(self, servo_ref_m: FloatArray) -> FloatArray:
@@ -335,6 +347,7 @@ class UdpDeviceEndpoint(LinkBase):
             sock.close()
             raise
         self._sock = sock
+        self._queued = _queued_poller(sock)
         self.peer, self._last = None, None
 
     def _close(self) -> None:
@@ -386,6 +399,8 @@ class UdpDeviceEndpoint(LinkBase):
             cmd = self.offer_datagram(data, addr)  # AF_INET: (host, port) already
             if cmd is not None:
                 newest = cmd
+            if not self._queued.poll(0):  # drained: cheaper than a recvfrom raising
+                break
         return newest
 
     def send(self, seq: int, stamp_ns: int, position_m: npt.ArrayLike | Vec3,

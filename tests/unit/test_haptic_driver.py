@@ -13,6 +13,7 @@ from services.drivers.haptic import (
     SAMPLE_STRUCT,
     SEQ_MOD,
     HapticDecodeError,
+    UdpDeviceEndpoint,
     UdpHapticDevice,
     decode_command,
     decode_sample,
@@ -141,3 +142,25 @@ def test_float64_arrays_are_checked_on_the_fast_path() -> None:
         encode_sample(0, 0, np.array([0.0, math.inf, 0.0]), np.zeros(3))
     with pytest.raises(ValueError, match="servo_ref_m"):
         encode_command(0, 0, np.array([math.nan, 0.0, 0.0]))
+
+
+def test_both_ends_drain_every_queued_datagram_and_keep_the_newest() -> None:
+    """Datagrams queued since the last call (loopback queues them as they are sent) are all
+    taken in one poll or read: the newest wins, the bad ones are counted, then nothing."""
+    with UdpDeviceEndpoint("127.0.0.1", 0) as ep:
+        dev = UdpHapticDevice(*ep.address)
+        with dev:
+            dev.command(np.array([0.01, 0.0, 0.0]))
+            dev.command(np.array([0.02, 0.0, 0.0]))
+            assert dev._sock is not None
+            dev._sock.send(b"junk")
+            cmd = ep.poll()
+            assert cmd is not None and cmd.servo_ref_m == (0.02, 0.0, 0.0)
+            assert (ep.commands, ep.bad_datagrams) == (3, 1)  # the zero reference of open()
+            assert ep.poll() is None
+            for seq in (1, 2):
+                assert ep.send(seq, 5, (0.001 * seq, 0.0, 0.0), (1.0, 2.0, 3.0))
+            s = dev.read()
+            assert s is not None and s.seq == 2 and dev.samples == 2
+            np.testing.assert_array_equal(s.position_m, [0.002, 0.0, 0.0])
+            assert dev.read() is s
