@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from dkb_common.sim.world import World
+from dkb_common.sim.world import Rays, World
 
 FloatArray = NDArray[np.float64]
 
@@ -262,7 +262,7 @@ class Scene:
     def raycast(
         self,
         origins: ArrayLike,
-        directions: ArrayLike,
+        directions: ArrayLike | Rays,
         max_range_m: float = math.inf,
         *,
         ray_stamps_ns: ArrayLike | None = None,
@@ -270,7 +270,8 @@ class Scene:
         """The nearer of the world's and the bodies' ranges (see Movers.raycast)."""
         r = self.world.raycast(origins, directions, max_range_m)
         if len(self.movers):
-            np.minimum(r, self.movers.raycast(origins, directions, max_range_m,
+            given = directions.directions if isinstance(directions, Rays) else directions
+            np.minimum(r, self.movers.raycast(origins, given, max_range_m,
                                               ray_stamps_ns=ray_stamps_ns), out=r)
         return r
 

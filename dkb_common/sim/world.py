@@ -107,6 +107,44 @@ class Waypoint:
             raise ValueError(f"tolerance_m must be finite and > 0, got {self.tolerance_m!r}")
 
 
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Rays:
+    """Ray directions checked and made unit once, to be cast from many origins (a beam at
+    one heading, a laser's steps): `Rays.of(directions)`."""
+
+    directions: FloatArray  # (N, 3) as given (the caller's array, not copied)
+    unit: FloatArray  # (3, N) unit vectors, rows contiguous (which numpy loops like)
+    inverse: FloatArray  # (3, N) 1 / unit (+-inf along an axis a ray does not move)
+    down: FloatArray  # (N,) -unit[2]: each ray's speed downwards
+    moving: tuple[bool, bool, bool]  # whether some ray moves along x, y, z
+
+    @classmethod
+    def of(cls, directions: ArrayLike) -> Rays:
+        """Directions (N, 3), finite and non-zero, of any length."""
+        d = np.asarray(directions, dtype=np.float64)
+        if d.ndim == 1:
+            d = d.reshape(1, -1)
+        if d.ndim != 2 or d.shape[1] != 3:
+            raise ValueError(f"directions must have shape (N, 3), got {d.shape}")
+        dt = np.array(d.T, order="C")  # a copy, normalised in place
+        x, y, z = dt
+        norms = np.sqrt(x * x + y * y + z * z)
+        if not (np.isfinite(norms) & (norms > 0)).all():
+            raise ValueError("directions must be finite and non-zero")
+        dt /= norms
+        with np.errstate(divide="ignore"):
+            inverse = 1.0 / dt
+        moving = np.asarray(dt.any(axis=1)).tolist()
+        dt.setflags(write=False)
+        inverse.setflags(write=False)
+        return cls(directions=d, unit=dt, inverse=inverse, down=-dt[2],
+                   moving=(moving[0], moving[1], moving[2]))
+
+    @property
+    def n(self) -> int:
+        return int(self.unit.shape[1])
+
+
 ScenarioValue = str | float | int | bool
 
 
@@ -174,25 +212,16 @@ class World:
     # ------------------------------------------------------------------ ray casting
 
     def raycast(
-        self, origins: ArrayLike, directions: ArrayLike, max_range_m: float = math.inf
+        self, origins: ArrayLike, directions: ArrayLike | Rays, max_range_m: float = math.inf
     ) -> FloatArray:
         """Range (m) along each direction to the first obstacle, inf if none within max_range_m.
 
         `origins` is one point (3,) for all rays or one per ray (N, 3); `directions` (N, 3) need
-        not be unit vectors. A ray starting inside or on an obstacle has range 0.
+        not be unit vectors (or `Rays` made of them once for many casts). A ray starting inside
+        or on an obstacle has range 0.
         """
-        d = np.asarray(directions, dtype=np.float64)
-        if d.ndim == 1:
-            d = d.reshape(1, -1)
-        if d.ndim != 2 or d.shape[1] != 3:
-            raise ValueError(f"directions must have shape (N, 3), got {d.shape}")
-        # (3, N): rows are contiguous, which numpy loops like; a copy, normalised below
-        dt = np.array(d.T, order="C")
-        x, y, z = dt
-        norms = np.sqrt(x * x + y * y + z * z)
-        if not (np.isfinite(norms) & (norms > 0)).all():
-            raise ValueError("directions must be finite and non-zero")
-        dt /= norms
+        rays = directions if isinstance(directions, Rays) else Rays.of(directions)
+        dt = rays.unit
         o = np.asarray(origins, dtype=np.float64)
         n = dt.shape[1]
         if o.shape not in ((3,), (n, 3)):
@@ -203,17 +232,16 @@ class World:
             raise ValueError(f"max_range_m must be > 0, got {max_range_m!r}")
         ot = o if o.ndim == 1 else np.ascontiguousarray(o.T)
         planes = None if self.floor_z_m is None and self.ceiling_z_m is None else (
-            self._ray_planes(ot[2], dt[2]))
+            self._ray_planes(ot[2], rays))
         ranges = None
         if len(self.boxes):
+            # a box farther from the origins than the range or every ray's floor or ceiling
+            # cannot be met first (a downward beam in a room skips every wall)
+            reach = max_range_m if planes is None else min(max_range_m, float(planes.max()))
             if o.ndim == 1:
-                # a box farther from the origin than every ray's floor or ceiling cannot be
-                # met first (a downward beam in a room skips every wall)
-                reach = max_range_m if planes is None else min(max_range_m,
-                                                               float(planes.max()))
-                ranges = self._raycast_boxes_one_origin(o, dt, reach)
+                ranges = self._raycast_boxes_one_origin(o, rays, reach)
             else:
-                ranges = _slab_dense(ot, dt, self._lo_ray, self._hi_ray)
+                ranges = self._raycast_boxes(ot, rays, reach)
         for row in self._cyl:
             t = _ray_cylinder(ot, dt, row)
             ranges = t if ranges is None else np.minimum(ranges, t, out=ranges)
@@ -224,26 +252,35 @@ class World:
         ranges[ranges > max_range_m] = np.inf
         return ranges
 
-    def _ray_planes(self, oz: FloatArray | float, dz: FloatArray) -> FloatArray:
-        """Distance along unit rays (vertical parts dz) from heights oz (one, or one per ray)
-        to the floor or ceiling: 0 from on or beyond a plane, inf for a ray not heading to it."""
-        planes = []  # (gap to the plane, > 0 on the free side; each ray's speed towards it)
+    def _ray_planes(self, oz: FloatArray | float, rays: Rays) -> FloatArray:
+        """Distance along the rays from heights oz (one, or one per ray) to the floor or
+        ceiling: 0 from on or beyond a plane, inf for a ray not heading to it."""
+        planes = []  # (gap to the plane, > 0 on the free side; the rays' speed towards it)
         if self.floor_z_m is not None:
-            planes.append((oz - self.floor_z_m, -dz))
+            planes.append((oz - self.floor_z_m, rays.down))
         if self.ceiling_z_m is not None:
-            planes.append((self.ceiling_z_m - oz, dz))
-        out = np.full(dz.shape, np.inf)
+            planes.append((self.ceiling_z_m - oz, rays.unit[2]))
+        out = np.full(rays.n, np.inf)
         for gap, towards in planes:
-            t = np.full(dz.shape, np.inf)
+            t = np.full(rays.n, np.inf)
             np.divide(gap, towards, out=t, where=towards > 0.0)
             np.copyto(t, 0.0, where=gap <= 0.0)
             np.minimum(out, t, out=out)
         return out
 
+    def _raycast_boxes(self, ot: FloatArray, rays: Rays, max_range_m: float) -> FloatArray:
+        """The boxes' ranges from one origin per ray ot (3, N): the slab test on the boxes
+        within max_range_m of the origins' bounding box."""
+        o_lo, o_hi = ot.min(axis=1), ot.max(axis=1)
+        lo, hi = self._lo_ray, self._hi_ray
+        gap = np.maximum(np.maximum(lo - o_hi, o_lo - hi), 0.0)
+        keep = np.sqrt(np.einsum("ij,ij->i", gap, gap)) <= max_range_m
+        return _slab_dense(ot, rays, lo[keep], hi[keep])
+
     def _raycast_boxes_one_origin(
-        self, o: FloatArray, dt: FloatArray, max_range_m: float
+        self, o: FloatArray, rays: Rays, max_range_m: float
     ) -> FloatArray:
-        n = dt.shape[1]
+        n = rays.n
         lo, hi = self._lo_ray, self._hi_ray
         gap = np.maximum(np.maximum(lo - o, o - hi), 0.0)
         dist2 = np.einsum("ij,ij->i", gap, gap)
@@ -254,10 +291,10 @@ class World:
             return np.full(n, np.inf)
         lo, hi = lo[keep], hi[keep]
         if n * lo.shape[0] <= _FUSED_MAX_PAIRS:
-            return _slab_fused(o, dt, lo, hi)
+            return _slab_fused(o, rays, lo, hi)
         if n * lo.shape[0] <= _DENSE_MAX_PAIRS:
-            return _slab_dense(np.broadcast_to(o[:, None], dt.shape), dt, lo, hi)
-        return _slab_per_box(o, dt, lo, hi)
+            return _slab_dense(np.broadcast_to(o[:, None], rays.unit.shape), rays, lo, hi)
+        return _slab_per_box(o, rays, lo, hi)
 
     # ------------------------------------------------------------------ distances
 
@@ -319,10 +356,9 @@ def _points(points: ArrayLike) -> FloatArray:
     return p
 
 
-def _flat_axes(ot: FloatArray, dt: FloatArray, lo: FloatArray,
+def _flat_axes(ot: FloatArray, rays: Rays, lo: FloatArray,
                hi: FloatArray) -> tuple[list[int], FloatArray, FloatArray]:
-    """The axes the slab test needs, and the boxes it needs them for (origins ot and
-    directions dt (3, N)).
+    """The axes the slab test needs, and the boxes it needs them for (origins ot (3, N)).
 
     Along an axis no ray moves (a level laser's z) the slab test only asks whether a ray's
     origin lies strictly within a box's extent: a box that holds every origin so drops the
@@ -330,9 +366,8 @@ def _flat_axes(ot: FloatArray, dt: FloatArray, lo: FloatArray,
     only (or one on its face) the axis stays, as the full test decides those exactly.
     """
     axes = [0, 1, 2]
-    moving = np.asarray(dt.any(axis=1)).tolist()
     for k in range(3):
-        if moving[k]:
+        if rays.moving[k]:
             continue
         o_min, o_max = float(ot[k].min()), float(ot[k].max())
         inside = (lo[:, k] < o_min) & (o_max < hi[:, k])
@@ -342,12 +377,12 @@ def _flat_axes(ot: FloatArray, dt: FloatArray, lo: FloatArray,
     return axes, lo, hi
 
 
-def _slab_fused(o: FloatArray, dt: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
-    """Slab method from one origin o (3,) outside every box, every axis of every ray dt
-    (3, N) and box at once (a beam's few pairs). Entry distances (N,), _slab_dense's: along
-    an axis no ray moves, the planes lie at +-inf and decide as dropping the axis does."""
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        inv = (1.0 / dt)[:, :, None]
+def _slab_fused(o: FloatArray, rays: Rays, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    """Slab method from one origin o (3,) outside every box, every axis of every ray and box
+    at once (a beam's few pairs). Entry distances (N,), _slab_dense's: along an axis no ray
+    moves, the planes lie at +-inf and decide as dropping the axis does."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        inv = rays.inverse[:, :, None]
         t1 = (lo.T - o[:, None])[:, None, :] * inv  # (3, N, B)
         t2 = (hi.T - o[:, None])[:, None, :] * inv
         tn = np.minimum(t1, t2).max(axis=0)
@@ -368,18 +403,18 @@ def _slab_narrow(tn: FloatArray | None, tf: FloatArray | None, t1: FloatArray,
     return tn, tf
 
 
-def _slab_dense(ot: FloatArray, dt: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+def _slab_dense(ot: FloatArray, rays: Rays, lo: FloatArray, hi: FloatArray) -> FloatArray:
     """Slab method for every (box, ray) pair, one axis at a time over (B, N) arrays whose rows
     are contiguous; origins ot (3, N), one per ray. Entry distances (N,)."""
-    n = dt.shape[1]
-    axes, lo, hi = _flat_axes(ot, dt, lo, hi)
+    n = rays.n
+    axes, lo, hi = _flat_axes(ot, rays, lo, hi)
     if not lo.shape[0]:
         return np.full(n, np.inf)
     lo_t, hi_t = lo.T[:, :, None], hi.T[:, :, None]  # (3, B, 1)
     tn: FloatArray | None = None
     tf: FloatArray | None = None
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        inv = 1.0 / dt
+    inv = rays.inverse
+    with np.errstate(invalid="ignore", over="ignore"):
         for k in axes:
             t1 = lo_t[k] - ot[k]
             t1 *= inv[k]
@@ -393,17 +428,17 @@ def _slab_dense(ot: FloatArray, dt: FloatArray, lo: FloatArray, hi: FloatArray) 
                       dtype=np.float64)
 
 
-def _slab_per_box(o: FloatArray, dt: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
-    """Slab method one box at a time over all rays dt (3, N); o (3,) lies outside every box."""
-    n = dt.shape[1]
+def _slab_per_box(o: FloatArray, rays: Rays, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    """Slab method one box at a time over all rays; o (3,) lies outside every box."""
+    n = rays.n
     best = np.full(n, np.inf)
     tn = np.empty(n)
     tf = np.empty(n)
     t1 = np.empty(n)
     t2 = np.empty(n)
     t3 = np.empty(n)
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        inv = 1.0 / dt
+    inv = rays.inverse
+    with np.errstate(invalid="ignore", over="ignore"):
         a_lo = lo - o
         a_hi = hi - o
         for b in range(lo.shape[0]):

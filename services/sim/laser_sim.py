@@ -30,7 +30,7 @@ from dkb_common.protocols.scip import (
 )
 from dkb_common.sim.movers import Movers, Scene
 from dkb_common.sim.scip_device import ScipDevice
-from dkb_common.sim.world import World, WorldError, load_world
+from dkb_common.sim.world import Rays, World, WorldError, load_world
 from dkb_common.wire.messages import SimTruth
 from dkb_common.wire.status import LaserSimStats
 from dkb_common.wire.topology import SIM_TRUTH, parse_key
@@ -108,15 +108,24 @@ class LaserScene:
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.max_extrapolation_s = max_extrapolation_s
         self.max_range_m = params.dmax_mm / 1000.0
+        self._step_dt_int_ns = self.step_dt_ns.astype(np.int64)
+        self._heading: tuple[float, F64, Rays] | None = None  # (yaw, Rz, the steps' rays)
+
+    def _turned(self, yaw_rad: float) -> tuple[F64, Rays]:
+        """Rz and the steps' rays in the world frame at heading yaw_rad (made again only when
+        the heading changes)."""
+        if self._heading is None or self._heading[0] != yaw_rad:
+            rz = _rz(yaw_rad)
+            self._heading = (yaw_rad, rz, Rays.of(self.dirs_body @ rz.T))
+        return self._heading[1], self._heading[2]
 
     def ranges_m(self, t_ns: int, pose: Pose, others: Movers | None = None) -> F64:
         """Ranges of the scan whose step 0 is at `t_ns` (inf: nothing within DMAX, nan: dropout);
         `others` (other vehicles) are met where they were at each step's time."""
-        rz = _rz(pose.yaw_rad)
-        dirs = self.dirs_body @ rz.T
+        rz, dirs = self._turned(pose.yaw_rad)
         origin = pose.position_world_m + rz @ self.offset_body
         v = pose.velocity_world_m_s
-        if pose.stamp_ns is None or not np.any(v):
+        if pose.stamp_ns is None or not v.any():
             origins: F64 = origin
         else:  # where the sensor was when each step was measured (yaw held)
             lim = self.max_extrapolation_s
@@ -127,7 +136,7 @@ class LaserScene:
         else:
             r = Scene(world=self.world, movers=others).raycast(
                 origins, dirs, self.max_range_m,
-                ray_stamps_ns=t_ns + self.step_dt_ns.astype(np.int64))
+                ray_stamps_ns=t_ns + self._step_dt_int_ns)
         if self.range_noise_m > 0.0:
             finite = np.isfinite(r)
             r[finite] += self.rng.normal(0.0, self.range_noise_m, int(finite.sum()))

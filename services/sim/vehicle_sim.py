@@ -38,7 +38,7 @@ from dkb_common.protocols.mavlink import (
 from dkb_common.sim.autopilot import AutopilotParams, SetpointVerdict
 from dkb_common.sim.movers import NO_MOVERS, Movers, Scene
 from dkb_common.sim.vehicle_model import TrueState, VehicleModelParams
-from dkb_common.sim.world import SHIPPED_WORLDS, World, load_world
+from dkb_common.sim.world import SHIPPED_WORLDS, Rays, World, load_world
 from dkb_common.wire.messages import SimTruth
 from dkb_common.wire.status import VehicleSimStats
 from dkb_common.wire.topology import SIM_TRUTH
@@ -298,23 +298,33 @@ def sonar_cone(fov_rad: float, rings: int = SONAR_CONE_RINGS) -> npt.NDArray[np.
     return np.array(dirs, dtype=np.float64)
 
 
-def beam_range(
-    world: World | Scene,
-    state: TrueState,
-    cone_body: npt.NDArray[np.float64],
-    offset_body_m: Vec3,
-    max_m: float,
-) -> float:
-    """Nearest echo (m) in a beam from the true pose; inf if none within max_m.
+class Beam:
+    """One rangefinder's beam: `cone_body` holds its directions in the body frame (e.g.
+    pointing backwards or down), turned with the heading only (the vehicle model is level,
+    no roll or pitch); the world-frame rays are made again only when the heading changes."""
 
-    `cone_body` holds the beam's directions in the body frame (e.g. pointing backwards or
-    down). The vehicle model is level (no roll or pitch), so the beam turns with yaw only.
-    """
-    yaw = state.yaw_rad
-    origin = np.add(state.position_m, body_to_world(offset_body_m, yaw))
-    c, s = math.cos(yaw), math.sin(yaw)
-    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return float(world.raycast(origin, cone_body @ rot.T, max_m).min())
+    def __init__(self, cone_body: npt.NDArray[np.float64], offset_body_m: Vec3,
+                 max_m: float) -> None:
+        self.cone_body = cone_body
+        self.offset_body_m = offset_body_m
+        self.max_m = max_m
+        self._yaw = math.nan  # the heading of _rays (nan: none yet)
+        self._rays: Rays | None = None
+
+    def rays(self, yaw_rad: float) -> Rays:
+        """The beam's rays in the world frame at heading yaw_rad."""
+        if self._rays is None or yaw_rad != self._yaw:
+            c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+            rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            self._rays = Rays.of(self.cone_body @ rot.T)
+            self._yaw = yaw_rad
+        return self._rays
+
+    def range(self, world: World | Scene, state: TrueState) -> float:
+        """Nearest echo (m) in the beam from the true pose; inf if none within max_m."""
+        yaw = state.yaw_rad
+        origin = np.add(state.position_m, body_to_world(self.offset_body_m, yaw))
+        return float(world.raycast(origin, self.rays(yaw), self.max_m).min())
 
 
 def rangefinder_cone(rf: RangefinderConfig) -> npt.NDArray[np.float64]:
@@ -427,16 +437,16 @@ def range_provider(
     and at `others()` (the other vehicles' bodies now) when given."""
     cone = -sonar_cone(math.radians(cfg.sonar_fov_deg))  # axis -x: backwards
     rng = np.random.default_rng(cfg.seed if seed is None else seed)
-    # DISTANCE_SENSOR.id -> (beam in the body frame, offset, max range, noise sigma)
-    beams = {cfg.sonar_mavlink_id: (cone, cfg.sonar_offset_m, cfg.sonar_max_m,
+    # DISTANCE_SENSOR.id -> (beam, noise sigma)
+    beams = {cfg.sonar_mavlink_id: (Beam(cone, cfg.sonar_offset_m, cfg.sonar_max_m),
                                     cfg.sonar_noise_m)}
     for rf in cfg.rangefinder:
-        beams[rf.mavlink_id] = (rangefinder_cone(rf), rf.offset_m, rf.max_m, rf.noise_m)
+        beams[rf.mavlink_id] = (Beam(rangefinder_cone(rf), rf.offset_m, rf.max_m), rf.noise_m)
 
     def read(ds: DistanceSensorConfig, state: TrueState) -> float | None:
-        beam, offset, max_m, noise_m = beams[ds.sensor_id]
+        beam, noise_m = beams[ds.sensor_id]
         scene: World | Scene = world if others is None else Scene(world=world, movers=others())
-        d = beam_range(scene, state, beam, offset, max_m)
+        d = beam.range(scene, state)
         if math.isfinite(d) and noise_m > 0.0:
             d = max(0.0, d + float(rng.normal(0.0, noise_m)))
         return d
