@@ -28,6 +28,7 @@ from dkb_common.sim.world import World
 
 FloatArray = NDArray[np.float64]
 Vec = Sequence[float] | FloatArray  # a 3-vector as numbers or a float64 array
+Vec3 = tuple[float, float, float]
 
 
 def _vec3(value: ArrayLike, what: str) -> FloatArray:
@@ -143,14 +144,18 @@ class HandTilt:
 
     def apply(self, force_n: FloatArray, t_s: float) -> FloatArray:
         """The force tilted by elevation_rad(t_s); a force without horizontal part is kept."""
-        h = math.hypot(float(force_n[0]), float(force_n[1]))
+        fx, fy, fz = np.asarray(force_n, dtype=np.float64).tolist()
+        return np.array(self.tilted(fx, fy, fz, t_s))
+
+    def tilted(self, fx: float, fy: float, fz: float, t_s: float) -> Vec3:
+        """apply() on plain floats."""
+        h = math.hypot(fx, fy)
         if h == 0.0 or self.amplitude_deg == 0.0:
-            return np.asarray(force_n, dtype=np.float64).copy()
+            return fx, fy, fz
         e = self.elevation_rad(t_s)
         c, s = math.cos(e), math.sin(e)
-        h_new = h * c - float(force_n[2]) * s
-        return np.array([force_n[0] * h_new / h, force_n[1] * h_new / h,
-                         h * s + float(force_n[2]) * c])
+        h_new = h * c - fz * s
+        return fx * h_new / h, fy * h_new / h, h * s + fz * c
 
 
 def _climb(gain_1_s: float, max_m_s: float, z_target_m: float, z_m: float) -> float:
@@ -570,7 +575,7 @@ class WaypointCourse:
         self._tols: list[float] = [float(t) for t in tol]
         self.index = 0
         self.reached_t_s: list[float] = []
-        self._filtered = np.zeros(3)
+        self._filtered: Vec3 = (0.0, 0.0, 0.0)
         self._last_t_s: float | None = None
         self._origin_m: FloatArray | None = None  # where the course began: the first leg's start
         self.tilt = HandTilt(amplitude_deg=cfg.tilt_deg, seed=cfg.tilt_seed)
@@ -591,13 +596,13 @@ class WaypointCourse:
     def completion_time_s(self) -> float | None:
         return self.reached_t_s[-1] if self.completed else None
 
-    def target_altitude_m(self, p: FloatArray) -> float:
+    def target_altitude_m(self, p: Vec) -> float:
         """The altitude the pilot holds at p: along the leg from the previous waypoint."""
         wx, wy, wz = self._wps[self.index]
         if self.index > 0:
             ax, ay, az = self._wps[self.index - 1]
         elif self._origin_m is not None:
-            ax, ay, az = (float(v) for v in self._origin_m)
+            ax, ay, az = self._origin_m.tolist()
         else:
             return wz
         leg_m = math.hypot(wx - ax, wy - ay)
@@ -611,10 +616,10 @@ class WaypointCourse:
     def started(self) -> bool:
         return self.started_t_s is not None
 
-    def _wanted_vel_world(self, t_s: float, p: FloatArray,
-                          others: Sequence[OtherVehicle] = ()) -> FloatArray:
+    def _wanted_vel_world(self, t_s: float, p: Vec3,
+                          others: Sequence[OtherVehicle] = ()) -> Vec3:
         c = self.cfg
-        px, py, pz = float(p[0]), float(p[1]), float(p[2])
+        px, py, pz = p
         while not self.completed:
             (wx, wy, wz), tol = self._wps[self.index], self._tols[self.index]
             ex, ey, ez = wx - px, wy - py, wz - pz
@@ -626,11 +631,14 @@ class WaypointCourse:
                     speed = min(speed, c.approach_gain_1_s * h_dist)
                 k = speed / h_dist if h_dist > 0.0 else 0.0
                 v_z = _climb(c.altitude_gain_1_s, c.max_climb_m_s, self.target_altitude_m(p), pz)
-                v = np.array([ex * k, ey * k, v_z])
-                return steer_aside(c.avoid, p, v, others) if others else v
+                v = (ex * k, ey * k, v_z)
+                if others:
+                    vx, vy, vz = steer_aside(c.avoid, p, v, others).tolist()
+                    return vx, vy, vz
+                return v
             self.reached_t_s.append(t_s)
             self.index += 1
-        return np.zeros(3)
+        return 0.0, 0.0, 0.0
 
     def force(self, t_s: float, obs: PilotObservation) -> FloatArray:
         c = self.cfg
@@ -647,7 +655,8 @@ class WaypointCourse:
             if not start_ready(self.start, t_s, p, first_leg, leader):
                 return np.zeros(3)  # hovering: the hand off the push
             self.started_t_s = t_s
-        vx, vy, vz = self._wanted_vel_world(t_s, p, obs.others).tolist()
+        px, py, pz = p.tolist()  # plain floats from here: numpy's per-call cost would dominate
+        vx, vy, vz = self._wanted_vel_world(t_s, (px, py, pz), obs.others)
         cy, sy = math.cos(obs.yaw_rad), math.sin(obs.yaw_rad)
         k = 1.0 / c.k1_m_s_per_n  # world -> body (world_to_body), then f = v / k1
         tx, ty, tz = (cy * vx + sy * vy) * k, (-sy * vx + cy * vy) * k, vz * k
@@ -656,10 +665,9 @@ class WaypointCourse:
             s = c.max_force_n / mag
             tx, ty, tz = tx * s, ty * s, tz * s
         alpha = 1.0 if c.reaction_tau_s == 0 else 1.0 - math.exp(-dt / c.reaction_tau_s)
-        fx, fy, fz = self._filtered.tolist()
-        self._filtered = np.array([fx + alpha * (tx - fx), fy + alpha * (ty - fy),
-                                   fz + alpha * (tz - fz)])
-        return self.tilt.apply(self._filtered, t_s)
+        fx, fy, fz = self._filtered
+        self._filtered = (fx + alpha * (tx - fx), fy + alpha * (ty - fy), fz + alpha * (tz - fz))
+        return np.array(self.tilt.tilted(*self._filtered, t_s))
 
 
 def _make_constant(params: Mapping[str, Any], world: World | None) -> Pilot:
