@@ -98,24 +98,27 @@ class Movers:
     def raycast(
         self,
         origins: ArrayLike,
-        directions: ArrayLike,
+        directions: ArrayLike | Rays,
         max_range_m: float = math.inf,
         *,
         ray_stamps_ns: ArrayLike | None = None,
     ) -> FloatArray:
         """Range (m) along each direction to the first body, inf if none within max_range_m.
 
-        `origins` (3,) or (N, 3), `directions` (N, 3) non-zero. Without `ray_stamps_ns` (N,)
-        the bodies stand at their centres; with it each ray meets them where they were when
-        it was measured (see the class).
+        `origins` (3,) or (N, 3), `directions` (N, 3) non-zero (or `Rays` made of them).
+        Without `ray_stamps_ns` (N,) the bodies stand at their centres; with it each ray
+        meets them where they were when it was measured (see the class).
         """
-        d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+        if isinstance(directions, Rays):
+            d, u = directions.directions, directions.unit.T
+        else:
+            d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+            x, y, z = np.ascontiguousarray(d.T)  # rows are contiguous
+            norms = np.sqrt(x * x + y * y + z * z)
+            if not (np.isfinite(norms).all() and (norms > 0).all()):
+                raise ValueError("directions must be finite and non-zero")
+            u = d / norms[:, None]  # the unit directions, as Rays.of makes them
         n = d.shape[0]
-        dt = np.ascontiguousarray(d.T)  # (3, N): rows are contiguous
-        hh = dt[0] * dt[0] + dt[1] * dt[1]
-        a = hh + dt[2] * dt[2]
-        if not (np.isfinite(a).all() and (a > 0).all()):
-            raise ValueError("directions must be finite and non-zero")
         o = np.asarray(origins, dtype=np.float64)
         if o.shape not in ((3,), (n, 3)) or not np.all(np.isfinite(o)):
             raise ValueError(f"origins must be finite, shape (3,) or ({n}, 3), got {o.shape}")
@@ -130,14 +133,12 @@ class Movers:
         o2 = o.reshape(-1, 3)
         lim = self.max_extrapolation_s
         if n * len(self) <= _ALL_PAIRS_MAX:  # few pairs: every one gets the exact test
-            if t_ray is None and o.ndim == 1 and not self._spheres_met(o, d / np.sqrt(a)[:, None],
-                                                                      max_range_m):
+            if t_ray is None and o.ndim == 1 and not self._spheres_met(o, u, max_range_m):
                 return out  # a beam (a rangefinder's cone) that passes every body by
             rel = o2[None, :, :] - self.centres_m[:, None, :]  # (M, N or 1, 3)
             if t_ray is not None:
                 dt_s = np.clip((t_ray[None, :] - self.stamps_ns[:, None]) / 1e9, -lim, lim)
                 rel = rel - dt_s[:, :, None] * self.velocities_m_s[:, None, :]
-            u = d / np.sqrt(a)[:, None]
             t = _entry(rel[..., 0], rel[..., 1], rel[..., 2], u[None, :, 0], u[None, :, 1],
                        u[None, :, 2], (self.radius_m + _RAY_EPS_M)[:, None],
                        (self.half_height_m + _RAY_EPS_M)[:, None])
@@ -163,12 +164,13 @@ class Movers:
         # only a ray whose horizontal line passes within r (+ margin) of a body's axis,
         # not behind it, can meet it (vertical rays always pass): the exact test runs on
         # those pairs only
-        hn = np.sqrt(hh)
+        dxy = np.ascontiguousarray(d[:, :2].T)  # (2, N)
+        hn = np.sqrt(dxy[0] * dxy[0] + dxy[1] * dxy[1])
         hn[hn == 0.0] = np.inf
         w = c[:, :2] - mid[:2]  # (K, 2): mid to each axis
         k = w.shape[0]
         # rows 0..K-1: how far along each ray; K..2K-1: signed distance of the axis
-        proj = np.concatenate([w, w[:, ::-1] * (-1.0, 1.0)]) @ (dt[:2] / hn)
+        proj = np.concatenate([w, w[:, ::-1] * (-1.0, 1.0)]) @ (dxy / hn)
         reach = (r + margin[keep])[:, None]
         flat = np.flatnonzero((np.abs(proj[k:]) <= reach) & (proj[:k] >= -reach))
         if not flat.size:
@@ -180,8 +182,7 @@ class Movers:
         if t_ray is not None:
             dt_s = np.clip((t_ray[nn] - self.stamps_ns[bk]) / 1e9, -lim, lim)
             rel -= dt_s[:, None] * self.velocities_m_s[bk]
-        norm = np.sqrt(a[nn])
-        du = d[nn] / norm[:, None]
+        du = u[nn]
         t = _entry(rel[:, 0], rel[:, 1], rel[:, 2], du[:, 0], du[:, 1], du[:, 2], r[kk],
                    self.half_height_m[bk] + _RAY_EPS_M)
         np.minimum.at(out, nn, t)
@@ -270,8 +271,7 @@ class Scene:
         """The nearer of the world's and the bodies' ranges (see Movers.raycast)."""
         r = self.world.raycast(origins, directions, max_range_m)
         if len(self.movers):
-            given = directions.directions if isinstance(directions, Rays) else directions
-            np.minimum(r, self.movers.raycast(origins, given, max_range_m,
+            np.minimum(r, self.movers.raycast(origins, directions, max_range_m,
                                               ray_stamps_ns=ray_stamps_ns), out=r)
         return r
 

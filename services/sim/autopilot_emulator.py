@@ -362,7 +362,12 @@ class AutopilotEmulator(MavlinkPort):
         conn = self._conn
         while not self.stopping.is_set():
             try:
-                msg = conn.recv_match(blocking=True, timeout=0.1)
+                # the next message, else wait for a datagram (what recv_match does, without
+                # its per-message filters and clock reads)
+                msg = conn.recv_msg()
+                if msg is None:
+                    conn.select(0.1)
+                    continue
             except (OSError, ValueError) as e:
                 if self.stopping.is_set():
                     return  # the port was closed under the read
@@ -370,8 +375,7 @@ class AutopilotEmulator(MavlinkPort):
                 with self._lock:
                     self._bad_data += 1
                 continue
-            if msg is not None:
-                self._handle(msg)
+            self._handle(msg)
 
     def _for_us(self, msg: Any) -> bool:
         target = int(getattr(msg, "target_system", 0))
