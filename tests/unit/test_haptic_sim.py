@@ -32,7 +32,14 @@ from dkb_common.wire.topology import SIM_PILOT, SIM_TRUTH
 from services.common.clock import FakeClock
 from services.drivers.haptic import HapticCommand, UdpDeviceEndpoint
 from services.runtime import Service
-from services.sim.haptic_sim import HapticSimConfig, HapticSimNode, PilotProgress, pilot_progress
+from services.sim.haptic_sim import (
+    MAX_DT_S,
+    HapticSimConfig,
+    HapticSimNode,
+    PilotProgress,
+    pilot_progress,
+    tick_dt_s,
+)
 
 
 def test_constant_push_progress() -> None:
@@ -361,6 +368,13 @@ def test_pilot_decides_at_pilot_hz_and_holds_between(pilot_hz: float, calls: int
     assert svc.pilot["world"](_command("push", force_n=np.array([0.0, 2.0, 0.0]))).accepted
     node.tick(t)
     assert node.devices[0].force_n == (0.0, 2.0, 0.0)
+
+
+def test_tick_dt_is_the_time_since_the_last_tick_within_bounds() -> None:
+    """The model steps by the time since the last tick: at least 10 us, at most MAX_DT_S."""
+    assert tick_dt_s(0.001) == 0.001
+    assert tick_dt_s(0.0) == 1e-5 and tick_dt_s(-0.5) == 1e-5
+    assert tick_dt_s(0.5) == MAX_DT_S and tick_dt_s(MAX_DT_S) == MAX_DT_S
 
 
 def test_pilot_hz_checked() -> None:

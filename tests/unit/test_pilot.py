@@ -225,6 +225,7 @@ def test_hand_tilt_is_seeded_small_slow_and_keeps_the_push() -> None:
     assert math.atan2(g[1], g[0]) == pytest.approx(math.atan2(f[1], f[0]))
     assert math.asin(g[2] / np.linalg.norm(g)) == pytest.approx(a.elevation_rad(5.0))
     np.testing.assert_array_equal(a.apply(np.array([0.0, 0.0, 2.0]), 5.0), [0.0, 0.0, 2.0])
+    assert a.tilted(3.0, -1.0, 0.0, 5.0) == tuple(g.tolist())  # the same on plain floats
     with pytest.raises(ValueError, match="tilt_deg"):
         HandTilt(amplitude_deg=math.nan)
 
