@@ -1,7 +1,9 @@
 """Flight-controller stand-in: speaks MAVLink like PX4 or ArduPilot over a UDP port.
 
-The physics (vehicle_model.step) runs at a fixed rate on its own worker against an injected
-clock; the state machine (dkb_common.sim.autopilot) decides what the vehicle is commanded to do.
+The physics (vehicle_model.step) runs in fixed steps of simulated time against an injected
+clock: its worker wakes when a message is due, and the steps up to now are made whenever the
+state is read or a message changes the command, so each step sees the set point of its own
+time. The state machine (dkb_common.sim.autopilot) decides what the vehicle is commanded to do.
 A `Link` (open, close, context manager) like the MAVLink link it talks to. Several emulators
 in one world run `stepped`: an `EmulatorGroup` steps them all from one worker, in lock-step.
 """
@@ -46,6 +48,11 @@ from services.common.lifecycle import LinkBase
 from services.drivers.mavlink_link import MavlinkPort, load_mavutil
 
 log = logging.getLogger(__name__)
+
+# Without a group the physics catches up whenever its state is read or changed, so its
+# worker need not wake per step: it waits for the next message due, or this long at most
+# (well within the 1 s gap that is taken for a clock jump).
+CATCH_UP_MAX_NS = 250_000_000
 
 # the range (m) one rangefinder reads from the true state; None: no reading this cycle
 RangeProvider = Callable[["DistanceSensorConfig", TrueState], float | None]
@@ -163,6 +170,7 @@ class AutopilotEmulator(MavlinkPort):
         self._clock = clock
         self._range_provider = range_provider
         self._on_step = on_step
+        self._catching_up = False  # open and not stepped: see _catch_up
         self._lock = threading.Lock()
         self._autopilot = Autopilot(config.autopilot)
         self._command: VelocityCommand = HOLD
@@ -200,6 +208,7 @@ class AutopilotEmulator(MavlinkPort):
             source_component=self.config.component_id,
         )
         self.align(self._clock.now_ns())
+        self._catching_up = not self._stepped
         self.worker("ap-emu-rx", self._rx_loop)
         if not self._stepped:
             self.worker("ap-emu-sim", self._sim_loop)
@@ -227,18 +236,25 @@ class AutopilotEmulator(MavlinkPort):
 
     def truth(self) -> TrueState:
         """The true vehicle state (world NWU)."""
-        with self._lock:
-            return self._state
+        return self.truth_stamped()[1]
 
     def command(self) -> VelocityCommand:
         """The velocity the autopilot commanded in the last physics step (zero when holding)."""
+        now = self._clock.now_ns()
         with self._lock:
-            return self._command
+            done = self._catch_up(now)
+            command = self._command
+        self._stepped_hook(done)
+        return command
 
     def truth_stamped(self) -> tuple[int, TrueState]:
         """(simulation time ns on the emulator's clock, true state)."""
+        now = self._clock.now_ns()
         with self._lock:
-            return self._sim_ns, self._state
+            done = self._catch_up(now)
+            stamped = self._sim_ns, self._state
+        self._stepped_hook(done)
+        return stamped
 
     def stats(self) -> EmulatorStats:
         """Current mode, arming and counters."""
@@ -278,14 +294,26 @@ class AutopilotEmulator(MavlinkPort):
             done.append((self._sim_ns, self._state))
         return done
 
+    def _catch_up(self, now_ns: int) -> list[tuple[int, TrueState]]:
+        """Open and not stepped, the physics steps up to now_ns before its state is read or a
+        message changes what the autopilot commands (under the lock): each step sees the
+        set point, mode and arming of its own time, as with a worker stepping at the rate."""
+        if not self._catching_up or self.stopping.is_set():
+            return []
+        return self._advance(now_ns)
+
+    def _stepped_hook(self, done: list[tuple[int, TrueState]]) -> None:
+        """The on_step hook for each step done (outside the lock)."""
+        if self._on_step is not None:
+            for t_ns, s in done:
+                self._on_step(t_ns, s)
+
     def advance(self, now_ns: int) -> TrueState:
         """Physics up to now_ns (the on_step hook sees each step); the state then."""
         with self._lock:
             done = self._advance(now_ns)
             state = self._state
-        if self._on_step is not None:
-            for t_ns, s in done:
-                self._on_step(t_ns, s)
+        self._stepped_hook(done)
         return state
 
     def send_due(self, now_ns: int) -> None:
@@ -315,7 +343,9 @@ class AutopilotEmulator(MavlinkPort):
             now = self._clock.now_ns()
             self.advance(now)
             self.send_due(now)
-            self._clock.wait_until_ns(self._clock.now_ns() + self._dt_ns, self.stopping)
+            due = min(self._next_hb, self._next_tel, *self._next_ds)
+            self._clock.wait_until_ns(min(due, self._clock.now_ns() + CATCH_UP_MAX_NS),
+                                      self.stopping)
 
     def _boot_ms(self, now_ns: int) -> int:
         return ((now_ns - self._boot_ns) // 1_000_000) & 0xFFFFFFFF
@@ -429,7 +459,9 @@ class AutopilotEmulator(MavlinkPort):
         )
         now = self._clock.now_ns()
         with self._lock:
+            done = self._catch_up(now)
             verdict = self._autopilot.on_position_target(sp, self._state.yaw_rad, now)
+        self._stepped_hook(done)
         if verdict is not SetpointVerdict.ACCEPTED:
             log.debug("set point rejected: %s (frame %d, mask %d)", verdict.value,
                       sp.coordinate_frame, sp.type_mask)
@@ -437,7 +469,9 @@ class AutopilotEmulator(MavlinkPort):
     def _on_set_mode(self, msg: Any) -> None:
         now = self._clock.now_ns()
         with self._lock:
+            done = self._catch_up(now)
             result = self._autopilot.request_mode_number(int(msg.custom_mode), now)
+        self._stepped_hook(done)
         self._ack(MSG_ID_SET_MODE, MAV_RESULT_ACCEPTED if result.accepted else MAV_RESULT_DENIED,
                   msg)
 
@@ -445,6 +479,7 @@ class AutopilotEmulator(MavlinkPort):
         command = int(msg.command)
         now = self._clock.now_ns()
         with self._lock:
+            done = self._catch_up(now)
             self._commands[command] = self._commands.get(command, 0) + 1
             ap = self._autopilot
             if command == MAV_CMD_DO_SET_MODE:
@@ -463,6 +498,7 @@ class AutopilotEmulator(MavlinkPort):
                     result = MAV_RESULT_DENIED
             else:
                 result = MAV_RESULT_UNSUPPORTED
+        self._stepped_hook(done)
         self._ack(command, result, msg)
 
     def _ack(self, command: int, result: int, msg: Any) -> None:
