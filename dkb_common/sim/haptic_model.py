@@ -175,12 +175,13 @@ def step(
         axes.append((x, v, xh, f_m, f_sv))
         total += x + v + xh + f_m + f_sv
     t_s = state.t_s + dt_s
-    vectors = tuple(zip(*axes, strict=True))
+    pos, vel, hand, f_meas, f_servo = zip(*axes, strict=True)
     if not math.isfinite(t_s + total):  # a nan or inf, or finite ones too large to sum
-        _check_finite(t_s, vectors)
+        _check_finite(t_s, (pos, vel, hand, f_meas, f_servo))
     # checked as the dataclass checks: made without its checks
     out = object.__new__(JoystickState)
-    vars(out).update(zip(_STATE_FIELDS, vectors, strict=True), t_s=t_s)
+    vars(out).update(t_s=t_s, pos_m=pos, vel_m_s=vel, hand_pos_m=hand, force_meas_n=f_meas,
+                     servo_force_n=f_servo)
     return out
 
 
