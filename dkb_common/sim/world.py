@@ -318,7 +318,25 @@ class World:
 
     def clearance(self, point: ArrayLike) -> float:
         """Distance (m) from one point to the nearest obstacle surface (0 inside, inf if none)."""
-        return float(self.clearances(np.asarray(point, dtype=np.float64).reshape(1, 3))[0])
+        p = np.asarray(point, dtype=np.float64)
+        if p.shape != (3,) or len(self._cyl) or not np.isfinite(p).all():
+            return float(self.clearances(p.reshape(1, 3))[0])
+        # clearances' arithmetic for the one point (a truth loop's, 100 times a second); the
+        # planes in floats, picking as np.minimum / np.maximum do (of equals, the second)
+        best = math.inf
+        if len(self.boxes):
+            q = np.maximum(np.maximum(self._lo - p, p - self._hi), 0)
+            best = float(np.sqrt(np.einsum("ij,ij->i", q, q).min()))
+        z = float(p[2])
+        gaps = []  # to the floor and the ceiling, > 0 on the free side
+        if self.floor_z_m is not None:
+            gaps.append(z - self.floor_z_m)
+        if self.ceiling_z_m is not None:
+            gaps.append(self.ceiling_z_m - z)
+        for gap in gaps:
+            gap = gap if gap > 0.0 else 0.0
+            best = best if best < gap else gap
+        return best
 
     def nearest_point(self, point: ArrayLike) -> FloatArray:
         """The point of the nearest obstacle closest to `point` (the point itself if inside)."""
