@@ -1,11 +1,13 @@
 """The one `Clock` type: monotonic nanoseconds and a stoppable wait. Tests pass `FakeClock`;
 a simulated separate host reads a `SkewedClock`.
 
-A wait sleeps in `time.sleep` (clock_nanosleep on Linux, a few tens of us late) and, with
-`spin_ns`, wakes that long before the deadline and spins the rest (the 1 kHz loops: a
-deadline met to about a microsecond for a few per cent of a core). Waits longer than
-`EVENT_WAIT_NS` sleep on the stop event, so a stop ends them at once; shorter ones end at
-their deadline (at most `EVENT_WAIT_NS` after a stop).
+A wait without `spin_ns` (every loop but the fast ones) is one wait on the stop event: one
+wake-up, a stop ends it at once, the deadline met to tens of microseconds. With `spin_ns`
+(the 1 kHz loops) it sleeps in `time.sleep` (clock_nanosleep on Linux, a few tens of us
+late), wakes that long before the deadline and spins the rest: a deadline met to about a
+microsecond for a few per cent of a core. Such a wait longer than `EVENT_WAIT_NS` first
+sleeps on the stop event, so a stop ends it at once; a shorter one ends at its deadline (at
+most `EVENT_WAIT_NS` after a stop).
 """
 
 from __future__ import annotations
@@ -30,7 +32,13 @@ class Clock(Protocol):
 
 
 def wait_mono_until_ns(deadline_ns: int, stop: threading.Event, spin_ns: int = 0) -> None:
-    """Wait until the monotonic clock reads `deadline_ns`: event, sleep, then spin `spin_ns`."""
+    """Wait until the monotonic clock reads `deadline_ns`: without `spin_ns` on the stop event
+    alone; with it event, sleep, then spin `spin_ns`."""
+    if spin_ns <= 0:
+        while (left := deadline_ns - time.monotonic_ns()) > 0:  # never ends early
+            if stop.wait(left / 1e9):
+                return
+        return
     remaining = deadline_ns - time.monotonic_ns()
     if remaining > EVENT_WAIT_NS:
         if stop.wait((remaining - EVENT_MARGIN_NS) / 1e9):
@@ -38,9 +46,8 @@ def wait_mono_until_ns(deadline_ns: int, stop: threading.Event, spin_ns: int = 0
         remaining = deadline_ns - time.monotonic_ns()
     if remaining > spin_ns:
         time.sleep((remaining - spin_ns) / 1e9)
-    if spin_ns > 0:
-        while time.monotonic_ns() < deadline_ns:
-            pass
+    while time.monotonic_ns() < deadline_ns:
+        pass
 
 
 class MonotonicClock:
