@@ -49,9 +49,9 @@ from services.drivers.mavlink_link import MavlinkPort, load_mavutil
 
 log = logging.getLogger(__name__)
 
-# The physics catches up whenever its state is read or changed, so its worker (an
-# emulator's or a group's) need not wake per step: it waits for the next message due, or
-# this long at most (well within the 1 s gap that is taken for a clock jump).
+# Without a group the physics catches up whenever its state is read or changed, so its
+# worker need not wake per step: it waits for the next message due, or this long at most
+# (well within the 1 s gap that is taken for a clock jump).
 CATCH_UP_MAX_NS = 250_000_000
 
 # the range (m) one rangefinder reads from the true state; None: no reading this cycle
@@ -171,7 +171,6 @@ class AutopilotEmulator(MavlinkPort):
         self._range_provider = range_provider
         self._on_step = on_step
         self._catching_up = False  # open and not stepped: see _catch_up
-        self._group: EmulatorGroup | None = None  # stepped: the group that steps it
         self._lock = threading.Lock()
         self._autopilot = Autopilot(config.autopilot)
         self._command: VelocityCommand = HOLD
@@ -241,7 +240,7 @@ class AutopilotEmulator(MavlinkPort):
 
     def command(self) -> VelocityCommand:
         """The velocity the autopilot commanded in the last physics step (zero when holding)."""
-        now = self._now_stepped()
+        now = self._clock.now_ns()
         with self._lock:
             done = self._catch_up(now)
             command = self._command
@@ -250,7 +249,7 @@ class AutopilotEmulator(MavlinkPort):
 
     def truth_stamped(self) -> tuple[int, TrueState]:
         """(simulation time ns on the emulator's clock, true state)."""
-        now = self._now_stepped()
+        now = self._clock.now_ns()
         with self._lock:
             done = self._catch_up(now)
             stamped = self._sim_ns, self._state
@@ -294,13 +293,6 @@ class AutopilotEmulator(MavlinkPort):
             self._steps += 1
             done.append((self._sim_ns, self._state))
         return done
-
-    def _now_stepped(self) -> int:
-        """The clock now, a group's members stepped up to it (before this member's lock)."""
-        now = self._clock.now_ns()
-        if self._group is not None:
-            self._group.catch_up(now)
-        return now
 
     def _catch_up(self, now_ns: int) -> list[tuple[int, TrueState]]:
         """Open and not stepped, the physics steps up to now_ns before its state is read or a
@@ -351,13 +343,9 @@ class AutopilotEmulator(MavlinkPort):
             now = self._clock.now_ns()
             self.advance(now)
             self.send_due(now)
-            self._clock.wait_until_ns(min(self.next_due_ns(),
-                                          self._clock.now_ns() + CATCH_UP_MAX_NS),
+            due = min(self._next_hb, self._next_tel, *self._next_ds)
+            self._clock.wait_until_ns(min(due, self._clock.now_ns() + CATCH_UP_MAX_NS),
                                       self.stopping)
-
-    def next_due_ns(self) -> int:
-        """When the next heartbeat, telemetry or rangefinder message is due."""
-        return min(self._next_hb, self._next_tel, *self._next_ds)
 
     def _boot_ms(self, now_ns: int) -> int:
         return ((now_ns - self._boot_ns) // 1_000_000) & 0xFFFFFFFF
@@ -469,7 +457,7 @@ class AutopilotEmulator(MavlinkPort):
             vz=float(msg.vz),
             yaw_rate=float(msg.yaw_rate),
         )
-        now = self._now_stepped()
+        now = self._clock.now_ns()
         with self._lock:
             done = self._catch_up(now)
             verdict = self._autopilot.on_position_target(sp, self._state.yaw_rad, now)
@@ -479,7 +467,7 @@ class AutopilotEmulator(MavlinkPort):
                       sp.coordinate_frame, sp.type_mask)
 
     def _on_set_mode(self, msg: Any) -> None:
-        now = self._now_stepped()
+        now = self._clock.now_ns()
         with self._lock:
             done = self._catch_up(now)
             result = self._autopilot.request_mode_number(int(msg.custom_mode), now)
@@ -489,7 +477,7 @@ class AutopilotEmulator(MavlinkPort):
 
     def _on_command_long(self, msg: Any) -> None:
         command = int(msg.command)
-        now = self._now_stepped()
+        now = self._clock.now_ns()
         with self._lock:
             done = self._catch_up(now)
             self._commands[command] = self._commands.get(command, 0) + 1
@@ -525,11 +513,9 @@ class AutopilotEmulator(MavlinkPort):
 
 
 class EmulatorGroup(LinkBase):
-    """Stepped emulators of one world, in lock-step: every member advances to the same time,
-    then `between(now_ns)` runs (the world sees everyone's new state). The steps up to now
-    are made whenever a member's state is read or a message changes its command, and by the
-    group's worker, which wakes when a member's message is due and sends what is due.
-    Opening the group opens every member."""
+    """Stepped emulators of one world on one physics worker, in lock-step: each period every
+    member advances to the same time, then `between(now_ns)` runs (the world sees everyone's
+    new state), then each sends what is due. Opening the group opens every member."""
 
     def __init__(
         self,
@@ -543,31 +529,11 @@ class EmulatorGroup(LinkBase):
         if not (math.isfinite(physics_rate_hz) and physics_rate_hz > 0.0):
             raise ValueError(f"physics_rate_hz: must be finite and > 0, got {physics_rate_hz!r}")
         self.members = tuple(members)
-        self._dt_ns = round(1e9 / physics_rate_hz)  # the members' step (their physics rate)
+        self._dt_ns = round(1e9 / physics_rate_hz)
         self._clock = clock
         self._between = between
-        self._step_lock = threading.RLock()  # one catch-up at a time
-        self._stepping = False  # a catch-up under way (its `between` may read the members)
         self.ticks = 0
-        for emu in self.members:
-            emu._group = self
 
-    def catch_up(self, now_ns: int) -> None:
-        """Every member up to now_ns, then `between`, if a step is due (a read from inside
-        `between` finds the members stepped already)."""
-        with self._step_lock:
-            if self._stepping or not self.is_open or self.stopping.is_set() or not any(
-                    now_ns - emu._sim_ns >= self._dt_ns for emu in self.members):
-                return
-            self._stepping = True
-            try:
-                for emu in self.members:
-                    emu.advance(now_ns)
-                if self._between is not None:
-                    self._between(now_ns)
-                self.ticks += 1
-            finally:
-                self._stepping = False
     def _open(self) -> None:
         opened: list[AutopilotEmulator] = []
         try:
@@ -592,9 +558,11 @@ class EmulatorGroup(LinkBase):
     def _run(self) -> None:
         while not self.stopping.is_set():
             now = self._clock.now_ns()
-            self.catch_up(now)
+            for emu in self.members:
+                emu.advance(now)
+            if self._between is not None:
+                self._between(now)
             for emu in self.members:
                 emu.send_due(now)
-            due = min(emu.next_due_ns() for emu in self.members)
-            self._clock.wait_until_ns(min(due, self._clock.now_ns() + CATCH_UP_MAX_NS),
-                                      self.stopping)
+            self.ticks += 1
+            self._clock.wait_until_ns(self._clock.now_ns() + self._dt_ns, self.stopping)
