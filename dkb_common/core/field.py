@@ -223,6 +223,35 @@ class Segment:
 
     def __post_init__(self) -> None:
         flat = self.ranges.reshape(-1)
+        if flat.size == 1 and self.sensor_dirs.shape[0] == 1:
+            self._one_ray(float(flat[0]))  # a single-beam ranger: plain floats
+        else:
+            self._rays(flat)
+        object.__setattr__(self, "_cos_c", math.cos(self.coverage_rad))
+        object.__setattr__(self, "_sin_c", math.sin(self.coverage_rad))
+        rt = tuple(tuple(row) for row in self.rotation.T.tolist())
+        object.__setattr__(self, "_rt", rt)
+
+    def _one_ray(self, r: float) -> None:
+        """valid and lambdas of one ray, as _rays computes them."""
+        ok = r > 0.0  # rejects nan, -inf, zero, negative; keeps +inf
+        ox, oy, oz = self.offset.tolist()
+        if not ok:
+            lam = math.nan
+        elif r == math.inf or (ox == 0.0 and oy == 0.0 and oz == 0.0):
+            lam = r
+        else:  # lambda = |o + r d_body|, with d_body . o = d_sensor . (R^T o)
+            (sx, sy, sz), = self.sensor_dirs.tolist()
+            (r0, r1, r2) = self.rotation.tolist()
+            od = (sx * (r0[0] * ox + r1[0] * oy + r2[0] * oz)
+                  + sy * (r0[1] * ox + r1[1] * oy + r2[1] * oz)
+                  + sz * (r0[2] * ox + r1[2] * oy + r2[2] * oz))
+            lam = math.sqrt(max(r * r + 2.0 * r * od + (ox * ox + oy * oy + oz * oz), 0.0))
+        object.__setattr__(self, "valid", np.array([ok]))
+        object.__setattr__(self, "lambdas", np.array([lam]))
+
+    def _rays(self, flat: FloatArray) -> None:
+        """valid and lambdas of every ray."""
         valid = flat > 0.0  # rejects nan, -inf, zero, negative; keeps +inf
         if self.offset.any():
             free_or_bad = np.where(valid, np.inf, np.nan)
@@ -237,10 +266,6 @@ class Segment:
             lambdas = np.where(valid, flat, np.nan)
         object.__setattr__(self, "valid", valid)
         object.__setattr__(self, "lambdas", lambdas)
-        object.__setattr__(self, "_cos_c", math.cos(self.coverage_rad))
-        object.__setattr__(self, "_sin_c", math.sin(self.coverage_rad))
-        rt = tuple(tuple(row) for row in self.rotation.T.tolist())
-        object.__setattr__(self, "_rt", rt)
 
     def sensor_dirs_at(self, idx: npt.NDArray[np.int64]) -> FloatArray:
         """Sensor-frame unit vectors of the rays `idx`."""
@@ -254,6 +279,8 @@ class Segment:
 
     def directions_at(self, idx: npt.NDArray[np.int64]) -> FloatArray:
         """Body-frame bearings eta_i of the rays `idx` (towards the return where there is one)."""
+        if idx.size == 1 and self.lambdas.size == 1 and self.sensor_dirs.shape[0] == 1:
+            return self._one_direction()[None, :]
         d = self.sensor_dirs_at(idx) @ self.rotation.T
         if not self.offset.any():
             return d
@@ -262,6 +289,20 @@ class Segment:
         ok = np.isfinite(lam) & (lam > 1e-9)
         pts = self.offset + np.where(ok, r, 0.0)[:, None] * d
         return np.where(ok[:, None], pts / np.where(ok, lam, 1.0)[:, None], d)
+
+    def _one_direction(self) -> FloatArray:
+        """directions_at([0]) of a single-beam ranger, on plain floats."""
+        (sx, sy, sz), = self.sensor_dirs.tolist()
+        (r0, r1, r2) = self.rotation.tolist()
+        dx = r0[0] * sx + r0[1] * sy + r0[2] * sz
+        dy = r1[0] * sx + r1[1] * sy + r1[2] * sz
+        dz = r2[0] * sx + r2[1] * sy + r2[2] * sz
+        ox, oy, oz = self.offset.tolist()
+        lam = float(self.lambdas[0])
+        if (ox == 0.0 and oy == 0.0 and oz == 0.0) or not (math.isfinite(lam) and lam > 1e-9):
+            return np.array([dx, dy, dz])
+        r = float(self.ranges.reshape(-1)[0])
+        return np.array([(ox + r * dx) / lam, (oy + r * dy) / lam, (oz + r * dz) / lam])
 
     @cached_property
     def directions(self) -> FloatArray:
@@ -391,6 +432,11 @@ class Segment:
         sz = r2[0] * ex + r2[1] * ey + r2[2] * ez
         c = self.coverage_rad
         if self.kind == "rays" or (self.kind == "planar" and self.angle_increment_rad == 0.0):
+            if self.lambdas.size == 1:  # a single beam: plain floats
+                if not self.valid[0]:
+                    return False
+                (dx, dy, dz), = self.sensor_dirs.tolist()
+                return bool(dx * sx + dy * sy + dz * sz >= self._cos_c)
             dots = self.sensor_dirs[self.valid] @ np.array([sx, sy, sz])
             return bool(dots.size) and float(dots.max()) >= self._cos_c
         if self.kind == "planar":

@@ -277,3 +277,40 @@ def test_a_single_beams_arcs_are_those_of_its_cone(rotation: np.ndarray,
     assert f.observes(np.array([math.cos(az), math.sin(az), 0.0]))
     out = az + half + 1e-3
     assert not f.observes(np.array([math.cos(out), math.sin(out), 0.0]))
+
+
+def _rotation(roll: float, pitch: float, yaw_rad: float) -> np.ndarray:
+    cr, sr, cp, sp, cy, sy = (math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch),
+                              math.cos(yaw_rad), math.sin(yaw_rad))
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]])
+
+
+@pytest.mark.parametrize("reading", [0.8, 3.0, math.inf, math.nan, 0.0, -1.0])
+@pytest.mark.parametrize(("offset", "rpy"), [
+    ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),
+    ((-0.2, 0.05, 0.0), (0.0, 0.0, math.pi)),  # a rear sonar
+    ((0.0, 0.0, -0.1), (0.0, math.pi / 2, 0.0)),  # a downward rangefinder
+    ((0.1, -0.3, 0.2), (0.3, -0.4, 1.1)),
+])
+def test_a_single_beam_is_the_general_segment_with_one_ray(
+        reading: float, offset: tuple[float, float, float],
+        rpy: tuple[float, float, float]) -> None:
+    """A one-ray segment is computed on plain floats: the same valid flag, lambda, bearing
+    and coverage as the numpy path gives the same ray in a segment of two."""
+    rot, c = _rotation(*rpy), math.radians(15.0)
+    one = RangeField.from_planar_scan([reading], angle_min=0.2, angle_increment=0.0,
+                                      offset=offset, rotation=rot, coverage_rad=c,
+                                      as_columns=False).segments[0]
+    two = RangeField.from_planar_scan([reading, reading], angle_min=0.2, angle_increment=0.0,
+                                      offset=offset, rotation=rot, coverage_rad=c,
+                                      as_columns=False).segments[0]
+    assert one.valid.tolist() == two.valid[:1].tolist()
+    np.testing.assert_allclose(one.lambdas, two.lambdas[:1], rtol=1e-12, equal_nan=True)
+    np.testing.assert_allclose(one.directions_at(np.array([0])), two.directions_at(np.array([0])),
+                               rtol=1e-12, atol=1e-15)
+    for az in np.linspace(-math.pi, math.pi, 73):
+        for el in (-1.4, -0.5, 0.0, 0.5, 1.4):
+            eta = (math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el))
+            assert one.observes(eta) is two.observes(eta)
