@@ -374,7 +374,11 @@ def test_central_router_keeps_each_identity_to_its_keys(certs: Certs, tmp_path: 
             assert state_in.count(b"mallory") == 0
             assert answered(station, CLOCK_KEY) == [b"tick"]
             assert answered(mallory, CLOCK_KEY) == []
-            assert answered(station, key(STATUS, FLEET, VEHICLE, service="router")) != []
+            # the router routes as soon as its session is open, its status queryable comes
+            # once its service has started: wait for it
+            wait_for(threading.Condition(),
+                     lambda: answered(station, key(STATUS, FLEET, VEHICLE, service="router")) != [],
+                     "the router's status reply to the base", check=check)
         with pytest.raises(zenoh.ZError):
             client(ep.replace("tls/localhost", "tcp/127.0.0.1"), None,
                    timeout_ms=REFUSED_TIMEOUT_MS)
