@@ -25,21 +25,22 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import zenoh
 from docs_block import DOCS, write_block
 
-from services.flight import Flight, FlightConfig, allocate_ports, service_configs
+from services.flight import Flight, FlightConfig, FlightResult, allocate_ports, service_configs
 from services.launch import Launcher, router_config, wait_alive
 from services.runtime import TIMING_DIR_ENV
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 SAMPLE_S = 0.25  # CPU sampling period
 LOOPS = ("joystick.tick", "haptic_sim.tick")
+T = TypeVar("T")
 
 
 def cpu_s(pid: int) -> float | None:
@@ -160,18 +161,24 @@ def bench_idle(workdir: Path, seconds: float) -> dict[str, Any]:
             "priority": priorities(workdir / "services")}
 
 
+def metered_flight(cfg: FlightConfig, meter: Callable[[dict[str, int]], T]
+                   ) -> tuple[FlightResult, T]:
+    """Fly `cfg`, with `meter(pids)` made once every service is alive (this process, the
+    flight's router and recorder, as "dkb sim")."""
+    with Flight(cfg) as flight:
+        flight.start()
+        pids = {n: p.pid for n, p in flight.launcher.procs.items()}
+        made = meter({"dkb sim": os.getpid(), **pids})
+        return flight.fly_started(), made
+
+
 def bench_flight(workdir: Path) -> dict[str, Any]:
     """A scenario B flight; CPU from the flight's start (every service alive) to its end."""
     timing = workdir / "timing"
     timing.mkdir(parents=True, exist_ok=True)
     os.environ[TIMING_DIR_ENV] = str(timing)
-    cfg = FlightConfig(scenario="B", out_dir=workdir)
-    with Flight(cfg) as flight:
-        flight.start()
-        pids = {n: p.pid for n, p in flight.launcher.procs.items()}
-        meter = CpuMeter({"dkb sim": os.getpid(), **pids})
-        result = flight.fly_started()
-        cpu = meter.stop()
+    result, meter = metered_flight(FlightConfig(scenario="B", out_dir=workdir), CpuMeter)
+    cpu = meter.stop()
     del os.environ[TIMING_DIR_ENV]
     return {"completed": result.completed, "seconds": round((result.t1_ns - result.t0_ns) / 1e9, 1),
             "cpu_pct": cpu, "loops": loops_in(timing, meter.window_ns),

@@ -23,8 +23,10 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+from bench_loop import metered_flight
+
 from services.common.lifecycle import PROFILE_DIR_ENV
-from services.flight import Flight, FlightConfig
+from services.flight import FlightConfig
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
@@ -107,12 +109,9 @@ def main() -> int:
         profile_dir = args.keep or Path(tmp) / "profiles"
         profile_dir.mkdir(parents=True, exist_ok=True)
         os.environ[PROFILE_DIR_ENV] = str(profile_dir)
-        with Flight(FlightConfig(scenario="B", out_dir=Path(tmp) / "flight")) as flight:
-            flight.start()
-            pids = {n: p.pid for n, p in flight.launcher.procs.items()}
-            meter = ThreadMeter({"dkb sim": os.getpid(), **pids})
-            result = flight.fly_started()
-            cpu = meter.stop()
+        result, meter = metered_flight(FlightConfig(scenario="B", out_dir=Path(tmp) / "flight"),
+                                       ThreadMeter)
+        cpu = meter.stop()
         del os.environ[PROFILE_DIR_ENV]
         print(f"scenario B, completed {result.completed}; CPU by process and thread, % of one "
               "core (profiled: above the unprofiled figures):")
@@ -120,7 +119,7 @@ def main() -> int:
             parts = ", ".join(f"{t} {v:.1f}" for t, v in sorted(threads.items(),
                                                                 key=lambda kv: -kv[1]) if v >= 0.5)
             print(f"  {name:18s} {sum(threads.values()):5.1f}   {parts}")
-        names = {pid: n for n, pid in pids.items()} | {os.getpid(): "dkb sim"}
+        names = {pid: n for n, pid in meter.pids.items()}
         report(profile_dir, names, args.top, args.process)
     return 0
 
