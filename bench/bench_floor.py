@@ -95,8 +95,15 @@ class Role:
     def pub(self, vehicle: str, name: str) -> Callable[[], None]:
         p = self.session.declare_publisher(k(vehicle, name))
         self.decls.append(p)
-        payload = bytes(SIZES[name])
-        return lambda: p.put(payload)
+        payload, stop = bytes(SIZES[name]), self.stop
+
+        def put() -> None:
+            try:
+                p.put(payload)
+            except zenoh.ZError:
+                if not stop.is_set():  # a callback still running as the session closes
+                    raise
+        return put
 
     def every(self, hz: float, fn: Callable[[int], None], name: str) -> None:
         self.loops.append(Loop(hz, fn, clock=MONOTONIC, stop=self.stop, name=name,
@@ -419,7 +426,12 @@ def measure(seconds: float, vehicles: int = 1, device_hz: float = 1000.0) -> dic
     return {"vehicles": vehicles, "device_hz": device_hz, "seconds": seconds, "cpu_pct": cpu,
             "recorded_msgs_per_s": round(rate, 1),
             "realtime_factor": round(loops[worst][0], 3), "worst_loop": worst,
-            "overruns_max_pct": round(max(o for _, o in loops.values()), 2)}
+            "overruns_max_pct": round(max(o for _, o in loops.values()), 2),
+            "slowest_loops": {n: [round(f, 3), round(o, 2)] for n, (f, o) in
+                              sorted(loops.items(), key=lambda x: x[1][0])[:5]},
+            # the loops whose ticks do not wait on a reply (a clock exchange does)
+            "slowest_timed_loop": min(((n, round(f, 3)) for n, (f, _) in loops.items()
+                                       if not n.endswith(".clock")), key=lambda x: x[1])}
 
 
 def _ints(text: str) -> list[int]:
@@ -451,11 +463,12 @@ def docs_lines(res: dict[str, Any]) -> list[str]:
              f"{','.join(f'{h:g}' for h in res['device_hz'])} --write-docs` on {res['machine']}, "
              f"load average {load} at the start, {res['seconds']:g} s per run:", "",
              "| vehicles | device loops (Hz) | CPU, % of one core | real-time factor (worst loop) "
-             "| overruns max % | messages/s at the recorder |",
-             "|---|---|---|---|---|---|"]
+             "| besides the clock exchanges | overruns max % | messages/s at the recorder |",
+             "|---|---|---|---|---|---|---|"]
     for run in res["runs"]:
         lines.append(f"| {run['vehicles']} | {run['device_hz']:g} | {run['cpu_pct']['total']} "
                      f"| {run['realtime_factor']} ({run['worst_loop']}) "
+                     f"| {run['slowest_timed_loop'][1]} ({run['slowest_timed_loop'][0]}) "
                      f"| {run['overruns_max_pct']} | {run['recorded_msgs_per_s']} |")
     one = next((r for r in res["runs"] if r["vehicles"] == 1), None)
     if one is not None:
@@ -488,6 +501,11 @@ def main(argv: list[str] | None = None) -> int:
                       f"of one core, real-time factor {run['realtime_factor']} "
                       f"({run['worst_loop']}), overruns up to {run['overruns_max_pct']} %, "
                       f"{run['recorded_msgs_per_s']} messages/s at the recorder", flush=True)
+                if run["realtime_factor"] < 0.99:
+                    print("  slowest loops (rate factor, overruns %): " + ", ".join(
+                        f"{n} {f} {o}" for n, (f, o) in run["slowest_loops"].items()))
+                    print("  slowest besides the clock exchanges: {} {}".format(
+                        *run["slowest_timed_loop"]))
                 if n == 1:
                     for name, v in run["cpu_pct"].items():
                         if name != "total":
