@@ -12,7 +12,11 @@ deadline. CPU is utime + stime from /proc/<pid>/stat of every process (this one 
 children) between the start and the end of the measurement, in per cent of one core.
 The machine's load average is printed beside the figures: on a shared machine they are noisy.
 
-    python bench/bench_loop.py [--json] [--idle-seconds S] [--no-flight] [--write-docs]
+After the flight, the flight's shape without work (bench/bench_floor.py) in the same run:
+`floor_cpu_pct` and `flight_to_floor`, the flight's CPU over it.
+
+    python bench/bench_loop.py [--json] [--idle-seconds S] [--no-flight] [--no-floor]
+                               [--write-docs]
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ from services.runtime import TIMING_DIR_ENV
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 SAMPLE_S = 0.25  # CPU sampling period
+FLOOR_SECONDS = 20.0  # the flight's shape without work, measured after the flight
 LOOPS = ("joystick.tick", "haptic_sim.tick")
 T = TypeVar("T")
 
@@ -233,6 +238,11 @@ def write_docs(res: dict[str, Any]) -> None:
                   f"haptic_sim's tick during the flight: overruns {hs.get('overrun_pct')} %, "
                   f"jitter p99 {hs.get('jitter_us_p99')} us, tick p99 {hs.get('tick_us_p99')} "
                   f"us. Tick threads: {prio}."]
+    if "floor_cpu_pct" in res:
+        lines += ["", f"The same flight's shape with no work in it (bench/bench_floor.py, "
+                      f"measured after the flight): {res['floor_cpu_pct']:g} % of one core; the "
+                      f"flight took {res['flight_to_floor']:g} times that (the target of 50 % "
+                      f"is {50.0 / res['floor_cpu_pct']:.2f} times it)."]
     write_block("bench_loop", "The 1 kHz loop and the services' CPU", lines, DOCS)
 
 
@@ -241,6 +251,8 @@ def main() -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--idle-seconds", type=float, default=10.0, help="idle measuring time")
     ap.add_argument("--no-flight", action="store_true", help="idle only")
+    ap.add_argument("--no-floor", action="store_true",
+                    help="skip the flight's shape without work (bench_floor.py)")
     ap.add_argument("--write-docs", action="store_true", help=f"write the figures into {DOCS}")
     args = ap.parse_args()
     if not 1.0 <= args.idle_seconds <= 600.0:
@@ -250,6 +262,12 @@ def main() -> int:
         idle = bench_idle(Path(tmp) / "idle", args.idle_seconds)
         flight = None if args.no_flight else bench_flight(Path(tmp) / "flight")
     res = summary(idle, flight, load)
+    if flight is not None and not args.no_floor:
+        from bench_floor import measure  # it reads this module's CpuMeter
+        floor = measure(FLOOR_SECONDS)
+        res["floor_cpu_pct"] = floor["cpu_pct"]["total"]
+        res["flight_to_floor"] = round(res["flight_cpu_pct"] / res["floor_cpu_pct"], 2)
+        res["floor"] = floor
     res["load_avg_1_5_15_end"] = [round(x, 2) for x in os.getloadavg()]
     if args.json:
         print(json.dumps(res))
