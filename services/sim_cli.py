@@ -333,10 +333,7 @@ def _print_report(rep: dict[str, Any], result: FlightResult, png: Path, out_dir:
           f"change up to {rep['setpoint_max_jump_m_s_per_20ms']} m/s within 20 ms (autopilot "
           f"command)")
     print(f"  fail-safe holds    {_holds_text(rep, joystick_log)}")
-    held = union_s((h["start_s"], h["end_s"]) for h in rep["holds"])
-    n = len(rep["holds"])
-    print(f"  held               {n} time{'' if n == 1 else 's'}, {held:.1f} s in all "
-          f"(report: holds)")
+    print(f"  held               {held_text(rep['holds'])}")
     link = rep["link"]
     if link is not None:
         print(f"  link               {_link_text(link)}")
@@ -384,6 +381,22 @@ def _m_s(v: float | None) -> str:
 
 def _ms(v: float | None) -> str:
     return "-" if v is None else f"{v:.0f} ms"
+
+
+def held_text(holds: list[dict[str, Any]]) -> str:
+    """The report's holds in one line: how many, by whom (each source's reasons are prefixed
+    with it: the joystick's fail safe and the executor's hold often overlap), and the time
+    the vehicle held in all, overlaps counted once."""
+    n = len(holds)
+    text = f"{n} time{'' if n == 1 else 's'}"
+    by: dict[str, int] = {}
+    for h in holds:
+        source = str(h["reason"]).split(":", 1)[0]
+        by[source] = by.get(source, 0) + 1
+    if by:
+        text += " (" + ", ".join(f"{src} {k}" for src, k in by.items()) + ")"
+    held = union_s((h["start_s"], h["end_s"]) for h in holds)
+    return f"{text}, {held:.1f} s in all (report: holds)"
 
 
 def _holds_text(rep: dict[str, Any], log: Path) -> str:

@@ -10,7 +10,7 @@ import pytest
 from dkb_common.wire.status import ClockStats, JoystickStats, ServiceStatus
 from services.cli import main
 from services.flight import FlightConfig, FlightResult, LostService, final_statuses
-from services.sim_cli import _holds_text, _print_report, loss_line, report
+from services.sim_cli import _holds_text, _print_report, held_text, loss_line, report
 
 LOG = Path("out/sim-B/services/joystick.log")
 
@@ -34,6 +34,30 @@ def test_holds_name_the_real_reasons(reasons: dict[str, int], first: str, episod
         "fail_safe_reasons": reasons, "first_fail_safe": first, "fail_safe_episodes": episodes
     }
     assert _holds_text(rep, LOG) == text
+
+
+def _hold(source: str, start_s: float, end_s: float) -> dict[str, Any]:
+    return {"start_s": start_s, "end_s": end_s, "reason": f"{source}: why",
+            "reasons": [f"{source}: why"]}
+
+
+@pytest.mark.parametrize(
+    ("holds", "text"),
+    [
+        ([], "0 times, 0.0 s in all (report: holds)"),
+        ([_hold("joystick", 0.0, 0.8)], "1 time (joystick 1), 0.8 s in all (report: holds)"),
+        # the start-up hold seen from both sides: two holds, the time counted once
+        ([_hold("joystick", 0.0, 0.8), _hold("velocity_executor", 0.1, 0.7)],
+         "2 times (joystick 1, velocity_executor 1), 0.8 s in all (report: holds)"),
+        ([_hold("velocity_executor", 1.0, 1.5), _hold("joystick", 3.0, 3.2),
+          _hold("velocity_executor", 5.0, 5.1)],
+         "3 times (velocity_executor 2, joystick 1), 0.8 s in all (report: holds)"),
+    ],
+)
+def test_held_line_says_who_held(holds: list[dict[str, Any]], text: str) -> None:
+    """The held line counts each side's holds, so that it reads beside the joystick's fail-safe
+    count, and the time held once where they overlap."""
+    assert held_text(holds) == text
 
 
 def test_loss_line_says_when_the_flight_ends() -> None:
