@@ -456,6 +456,16 @@ def _hzs(text: str) -> list[float]:
     return vals
 
 
+def _seconds(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not 1.0 <= v <= 600.0:
+        raise argparse.ArgumentTypeError(f"{text!r} not in [1, 600]")
+    return v
+
+
 def docs_lines(res: dict[str, Any]) -> list[str]:
     load = ", ".join(f"{x:g}" for x in res["load_avg_1_5_15"])
     lines = [f"Measured by `python bench/bench_floor.py --vehicles "
@@ -483,13 +493,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="vehicle counts, e.g. 1,2,4 (default 1: a flight)")
     ap.add_argument("--device-hz", type=_hzs, default=[1000.0],
                     help="the joysticks' and devices' loop rates, e.g. 1000,250 (default 1000)")
-    ap.add_argument("--seconds", type=float, default=20.0, help="per run (default 20)")
+    ap.add_argument("--seconds", type=_seconds, default=20.0,
+                    help="per run, 1-600 (default 20)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--write-docs", action="store_true",
                     help="write the figures into docs/benchmarks.md")
     args = ap.parse_args(argv)
-    if not 1.0 <= args.seconds <= 600.0:
-        ap.error(f"--seconds: {args.seconds} not in [1, 600]")
     load = os.getloadavg()
     runs = []
     for hz in args.device_hz:
