@@ -151,7 +151,11 @@ class RealtimeConfig:
     "off" leaves the scheduler alone. A refusal is logged once and the loop runs anyway.
     With `nice_other_threads` (auto, nice) the process's other threads get `nice` too: the
     tick waits for whichever of them holds the GIL. A fast loop wakes `spin_us` before each
-    deadline and spins the rest.
+    deadline and spins the rest. In a process with a fast loop the GIL's switch interval is
+    `gil_switch_us` (CPython's default is 5 ms): a thread holding the GIL hands it to the
+    waiting tick within that. Short suits free cores (a base station, one simulated flight);
+    where every core is busy (a simulated fleet) the extra switches cost more than they give
+    (docs/benchmarks.md).
     """
 
     policy: Literal["auto", "fifo", "nice", "off"] = "auto"
@@ -160,6 +164,7 @@ class RealtimeConfig:
     nice_other_threads: bool = False  # see docs/benchmarks.md: other services share the cores
     spin_us: float = 30.0
     min_hz: float = 200.0
+    gil_switch_us: float = 50.0
 
     def __post_init__(self) -> None:
         if self.policy not in ("auto", "fifo", "nice", "off"):
@@ -172,6 +177,8 @@ class RealtimeConfig:
             raise ValueError(f"spin_us: {self.spin_us!r} not in [0, 1000]")
         if not (math.isfinite(self.min_hz) and self.min_hz > 0):
             raise ValueError(f"min_hz: {self.min_hz!r} must be finite and > 0")
+        if not (math.isfinite(self.gil_switch_us) and 10.0 <= self.gil_switch_us <= 5000.0):
+            raise ValueError(f"gil_switch_us: {self.gil_switch_us!r} not in [10, 5000]")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -96,6 +96,10 @@ log = logging.getLogger("dkb.fleet")
 FLEETS_DIR = DEPLOY_DIR / "fleets"
 WORLD_HOST = "world"  # the simulators' own identity: they host every vehicle
 SIMULATORS = ("vehicle_sim", "laser_sim", "haptic_sim")
+# a fleet keeps every core busy: the GIL's switch interval at 200 us, not a base station's
+# 50 us, in the processes with a device loop (crossing: 100-132 holds per vehicle at 200 us,
+# 130-209 at 50 us, in two runs each; docs/benchmarks.md)
+FLEET_REALTIME = {"gil_switch_us": 200.0}
 ONBOARD = ("velocity_executor", "sensor_publisher")
 BASE_SERVICES = ("boundary", "joystick")
 VEHICLE_SERVICES = (*ONBOARD, *BASE_SERVICES)
@@ -345,6 +349,7 @@ def fleet_configs(cfg: FleetConfig, scenario: FleetScenario, ports: Mapping[str,
         for s in VEHICLE_SERVICES:
             out[process_name(v.name, s)] = services[s]
         out[process_name(v.name, "joystick")]["loop_hz"] = cfg.joystick_hz
+        out[process_name(v.name, "joystick")]["realtime"] = FLEET_REALTIME
         if i == 0:  # the world hosts: the first vehicle's configs without its own keys
             for s in SIMULATORS:
                 sims[s] = {**services[s], "identity": {"fleet": fleet, "vehicle": WORLD_HOST},
@@ -365,6 +370,7 @@ def fleet_configs(cfg: FleetConfig, scenario: FleetScenario, ports: Mapping[str,
             out[s].pop("pilot", None)
             out[s].pop("pilot_params", None)
             out[s]["loop_hz"] = cfg.joystick_hz  # the devices at their hosts' rate
+            out[s]["realtime"] = FLEET_REALTIME
     if cfg.linked:
         out[BASE_HOST] = {
             "identity": {"fleet": fleet, "vehicle": "base", "name": BASE_HOST},

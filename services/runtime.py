@@ -468,12 +468,6 @@ class Loop:
 TIMING_WINDOW = 1000  # ticks in the lateness and run-time percentiles
 # env: a directory each loop writes its whole run's per-tick timing to (bench/bench_loop.py)
 TIMING_DIR_ENV = "DKB_LOOP_TIMING_DIR"
-# the GIL's switch interval in a process with a fast loop: a thread that holds the GIL (a
-# Zenoh callback decoding a message) hands it to the waiting tick within this (default 5 ms).
-# A tick gives the GIL up at each syscall and may wait this long again to get it back:
-# 50 us rather than 200 us took the joystick's in-flight tick p99 from 469-617 to 405-531 us
-# over five paired flights (docs/benchmarks.md)
-FAST_SWITCH_INTERVAL_S = 0.00005
 PR_SET_TIMERSLACK = 29
 TIMER_SLACK_NS = 1000  # a fast loop's sleeps end within this of their time (default 50 us)
 
@@ -885,7 +879,7 @@ class Service:
         ]
         switch_s = sys.getswitchinterval()
         if any(lp.fast for lp in self._loops) and self.realtime.policy != "off":
-            sys.setswitchinterval(FAST_SWITCH_INTERVAL_S)
+            sys.setswitchinterval(self.realtime.gil_switch_us / 1e6)
             if self.realtime.nice_other_threads and self.realtime.policy in ("auto", "nice"):
                 nice_threads(self.realtime.nice, self.log)
         try:

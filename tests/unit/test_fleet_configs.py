@@ -16,10 +16,11 @@ from typing import Any
 
 import pytest
 
-from dkb_common.config import SessionConfig, config_from_dict
+from dkb_common.config import ServiceConfig, SessionConfig, config_from_dict
 from services.cli import main
 from services.fleet import (
     BASE_HOST,
+    FLEET_REALTIME,
     SIMULATORS,
     FleetConfig,
     fleet_configs,
@@ -151,6 +152,25 @@ def test_without_a_link_every_process_is_a_client_of_the_one_router() -> None:
     for name, c in configs.items():
         if name != "router":
             assert c["session"]["connect"] == [f"tcp/127.0.0.1:{ports['router']}"], name
+
+
+def test_a_fleets_device_loops_keep_the_longer_gil_switch_interval() -> None:
+    """Every process with a device loop (each joystick, the devices' host) takes the fleet's
+    GIL switch interval as its config reads it; the others keep the default."""
+    cfg = FleetConfig(scenario="swap")
+    scenario = cfg.load()
+    ports = {k: 22000 + i for i, k in enumerate(port_kinds(("v1", "v2")))}
+    configs = fleet_configs(cfg, scenario, ports)
+    fast = sorted(n for n in configs if n.endswith("joystick") or n == "haptic_sim")
+    assert fast == ["haptic_sim", "v1.joystick", "v2.joystick"]
+    for name, c in configs.items():
+        if name == "router":
+            continue
+        table = {"identity": {"fleet": "f", "vehicle": "v", "name": "x"},
+                 **({"realtime": c["realtime"]} if "realtime" in c else {})}
+        rt = config_from_dict(ServiceConfig, table, name).realtime
+        expected = FLEET_REALTIME["gil_switch_us"] if name in fast else 50.0
+        assert rt.gil_switch_us == expected, name
 
 
 @pytest.mark.parametrize(("flight", "needle"), [

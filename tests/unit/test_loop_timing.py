@@ -175,6 +175,8 @@ def test_policy_limits_what_is_asked(monkeypatch: pytest.MonkeyPatch, policy: st
     ({"nice": -21}, "realtime.nice: -21 not in [-20, 19]"),
     ({"spin_us": 5000.0}, "realtime.spin_us: 5000.0 not in [0, 1000]"),
     ({"min_hz": 0.0}, "realtime.min_hz: 0.0 must be finite and > 0"),
+    ({"gil_switch_us": 5.0}, "realtime.gil_switch_us: 5.0 not in [10, 5000]"),
+    ({"gil_switch_us": float("nan")}, "realtime.gil_switch_us: nan not in [10, 5000]"),
 ])
 def test_realtime_table_errors_name_the_key(table: dict[str, object], message: str) -> None:
     """A bad [realtime] value is refused with its key path."""
@@ -186,11 +188,12 @@ def test_realtime_table_errors_name_the_key(table: dict[str, object], message: s
 
 def test_realtime_defaults() -> None:
     """By default every service asks SCHED_FIFO 10 for its >= 200 Hz loops (its other threads
-    keep their nice value), spinning 30 us."""
+    keep their nice value), spinning 30 us, with the GIL's switch interval at 50 us."""
     cfg = config_from_dict(ServiceConfig, {"identity": {"fleet": "f", "vehicle": "v",
                                                         "name": "joystick"}})
     assert cfg.realtime == RealtimeConfig(policy="auto", fifo_priority=10, nice=-10,
-                                          nice_other_threads=False, spin_us=30.0, min_hz=200.0)
+                                          nice_other_threads=False, spin_us=30.0, min_hz=200.0,
+                                          gil_switch_us=50.0)
 
 
 
