@@ -51,7 +51,15 @@ def bearing_angles(v: npt.ArrayLike) -> tuple[float, float]:
     return math.atan2(y, x), math.asin(max(-1.0, min(1.0, z / r)))
 
 
+_F64 = np.dtype(np.float64)
+
+
 def _vec3(v: npt.ArrayLike, name: str) -> Vec:
+    if type(v) is np.ndarray and v.dtype is _F64 and v.shape == (3,):  # the tick's case
+        x, y, z = v.tolist()
+        if x - x == 0.0 and y - y == 0.0 and z - z == 0.0:  # finite (nan or inf give nan)
+            return x, y, z
+        raise ValueError(f"{name}: must be finite, got {[x, y, z]}")
     try:
         a = v if isinstance(v, np.ndarray) else np.asarray(v, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -210,10 +218,11 @@ def command_velocity(
     `v_max_m_s`: a smaller v_max for this call; the whole boundary shrinks with it (the ball
     and every b_j), without rebuilding the prepared constraints.
     """
-    f = _vec3(f_user, "f_user")
-    u = (params.k1 * f[0], params.k1 * f[1], params.k1 * f[2])
-    strict = params.mode != "paper"
-    return np.array(_limited(u, field, params, _scale(params, v_max_m_s), strict))
+    x, y, z = _vec3(f_user, "f_user")
+    k1 = params.k1
+    scale = 1.0 if v_max_m_s is None else _scale(params, v_max_m_s)
+    return np.array(_limited((k1 * x, k1 * y, k1 * z), field, params, scale,
+                             params.mode != "paper"))
 
 
 def servo_reference(
@@ -224,10 +233,10 @@ def servo_reference(
     v_max_m_s: float | None = None,
 ) -> FloatArray:
     """Eq. 6 in paper mode; in strict mode k2 times the projection of v onto C (joystick, m)."""
-    strict = params.mode != "paper"
-    w = _limited(_vec3(v, "v"), field, params, _scale(params, v_max_m_s), strict)
+    scale = 1.0 if v_max_m_s is None else _scale(params, v_max_m_s)
+    wx, wy, wz = _limited(_vec3(v, "v"), field, params, scale, params.mode != "paper")
     k2 = params.k2
-    return np.array([k2 * w[0], k2 * w[1], k2 * w[2]])
+    return np.array((k2 * wx, k2 * wy, k2 * wz))
 
 
 def admissible_velocity(

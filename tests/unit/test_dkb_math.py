@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -189,14 +190,38 @@ def test_unobserved_policy_every_mode(params: DKBParams, policy: str, expected: 
         assert v[1] > 0
 
 
+def _strided(values: list[float]) -> np.ndarray:
+    """A float64 3-vector that is a view with a stride (not contiguous)."""
+    return np.repeat(np.asarray(values, dtype=np.float64), 2)[::2]
+
+
+# a list, a float64 array (the tick's fast path), a strided view, another dtype
+AS_INPUT = [list, lambda b: np.asarray(b, dtype=np.float64), _strided,
+            lambda b: np.asarray(b, dtype=np.float32)]
+
+
 @pytest.mark.parametrize("params", MODES, ids=lambda p: p.mode)
 @pytest.mark.parametrize("bad", [[math.nan, 0.0, 0.0], [0.0, math.inf, 0.0], [0.0, 0.0, -math.inf]])
-def test_non_finite_inputs_raise_naming_the_argument(params: DKBParams, bad: list[float]) -> None:
-    """A non-finite f_user or v raises ValueError naming the argument."""
-    with pytest.raises(ValueError, match="f_user"):
-        command_velocity(bad, ray(1.0), params)
-    with pytest.raises(ValueError, match=r"^v:"):
-        servo_reference(bad, ray(1.0), params)
+@pytest.mark.parametrize("as_input", AS_INPUT, ids=["list", "f64", "strided", "f32"])
+def test_non_finite_inputs_raise_naming_the_argument(params: DKBParams, bad: list[float],
+                                                     as_input: Any) -> None:
+    """A non-finite f_user or v raises ValueError naming the argument, whatever its form."""
+    with pytest.raises(ValueError, match="f_user: must be finite"):
+        command_velocity(as_input(bad), ray(1.0), params)
+    with pytest.raises(ValueError, match=r"^v: must be finite"):
+        servo_reference(as_input(bad), ray(1.0), params)
+
+
+@pytest.mark.parametrize("params", MODES, ids=lambda p: p.mode)
+@pytest.mark.parametrize("as_input", AS_INPUT, ids=["list", "f64", "strided", "f32"])
+def test_every_input_form_gives_the_same_result(params: DKBParams, as_input: Any) -> None:
+    """The fast path for a float64 array gives what a list gives."""
+    f, v = [0.5, 2.0, 0.25], [0.2, -0.1, 0.0]
+    field = ray(1.0)
+    assert command_velocity(as_input(f), field, params).tolist() == pytest.approx(
+        command_velocity(f, field, params).tolist(), abs=1e-6)
+    assert servo_reference(as_input(v), field, params).tolist() == pytest.approx(
+        servo_reference(v, field, params).tolist(), abs=1e-6)
 
 
 def test_wrong_shape_raises() -> None:
