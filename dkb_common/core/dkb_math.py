@@ -142,9 +142,11 @@ def _unobserved_part(v: Vec, field: RangeField, params: DKBParams) -> Vec:
     cov = field.coverage()
     if vz > 0.0:
         if not cov.up:  # with no valid ray at all (fail safe) the climb cap does not apply
-            vz = min(vz, limit if cov.blind else params.unobserved_up_limit_m_s)
-    elif vz < 0.0 and not cov.down:
-        vz = max(vz, -limit)
+            up = limit if cov.blind else params.unobserved_up_limit_m_s
+            if vz > up:
+                vz = up
+    elif vz < 0.0 and not cov.down and vz < -limit:
+        vz = -limit
     if not cov.all_round:
         rh2 = vx * vx + vy * vy
         if rh2 > limit * limit:

@@ -619,10 +619,14 @@ class Coverage:
             else:
                 return 0.0
         a, b = lo[i], hi[i]
-        m = min(margin_rad, 0.5 * (b - a))
+        half = 0.5 * (b - a)
+        m = margin_rad if margin_rad < half else half  # comparisons: min() costs more here
         if m <= 0.0:
             return 0.0
-        return min(1.0, (x - a) / m, (b - x) / m)
+        w, w_hi = (x - a) / m, (b - x) / m
+        if w_hi < w:
+            w = w_hi
+        return 1.0 if w > 1.0 else w
 
 
 @dataclass(frozen=True, eq=False)

@@ -19,6 +19,7 @@ from dkb_common import (
     project,
     servo_reference,
 )
+from dkb_common.core.field import Coverage
 from tests.unit.halfspaces import cast, planar_scan, wall
 
 PAPER = DKBParams(k1=1.0, k2=1.0, v_max=0.5, d_sf=0.8, d_th=1.5, mode="paper")
@@ -561,6 +562,28 @@ def test_coverage_weight_agrees_with_observes(fld: RangeField) -> None:
         if seen != (w > 0.0):
             near = [fld.observes((math.cos(az + d), math.sin(az + d), 0.0)) for d in (-tol, tol)]
             assert near[0] != near[1], math.degrees(az)
+
+
+@pytest.mark.parametrize(("arc_deg", "az_deg", "margin_deg", "expected"), [
+    ((-10.0, 10.0), 0.0, 5.0, 1.0),  # deeper than the margin
+    ((-10.0, 10.0), -10.0, 5.0, 0.0),  # on the edge
+    ((-10.0, 10.0), -7.5, 5.0, 0.5),  # half way through the margin
+    ((-10.0, 10.0), 8.0, 5.0, 0.4),  # near the upper edge
+    ((-10.0, 10.0), 11.0, 5.0, 0.0),  # outside
+    ((-2.0, 2.0), 0.0, 5.0, 1.0),  # narrower than two margins: full at its centre
+    ((-2.0, 2.0), 1.0, 5.0, 0.5),  # ... the margin is its half width
+    ((-10.0, 10.0), 3.0, 0.0, 0.0),  # no margin: nothing passes
+    ((170.0, 190.0), -175.0, 5.0, 1.0),  # an arc across +-180 deg (azimuths mod 360)
+    ((170.0, 190.0), -172.0, 5.0, 0.4),
+])
+def test_coverage_weight_table(arc_deg: tuple[float, float], az_deg: float, margin_deg: float,
+                               expected: float) -> None:
+    """w = min(1, (x - a) / m, (b - x) / m) inside an arc [a, b], m = min(margin, half width);
+    0 outside and with no margin."""
+    lo, hi = (math.radians(a) for a in arc_deg)  # in [0, 2 pi), the one across 0 from < 0
+    cov = Coverage(arc_lo=(lo,), arc_hi=(hi,), up=False, down=False, blind=False)
+    w = cov.weight(math.radians(az_deg), math.radians(margin_deg))
+    assert w == pytest.approx(expected, abs=1e-9)
 
 
 def test_coverage_all_round_and_vertical() -> None:
