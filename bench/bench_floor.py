@@ -46,6 +46,7 @@ import zenoh
 from bench_loop import CpuMeter
 from docs_block import DOCS, write_block
 
+from services.argtypes import number_list, seconds_up_to
 from services.common.clock import MONOTONIC
 from services.launch import free_ports, router_config
 from services.runtime import LOOPBACK_LISTEN, Loop, RateLimitedLog, log
@@ -434,38 +435,6 @@ def measure(seconds: float, vehicles: int = 1, device_hz: float = 1000.0) -> dic
                                        if not n.endswith(".clock")), key=lambda x: x[1])}
 
 
-def _ints(text: str) -> list[int]:
-    try:
-        vals = [int(x) for x in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected integers separated by commas, got {text!r}") from None
-    if not all(1 <= v <= 16 for v in vals):
-        raise argparse.ArgumentTypeError(f"each must be in 1..16, got {text!r}")
-    return vals
-
-
-def _hzs(text: str) -> list[float]:
-    try:
-        vals = [float(x) for x in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected numbers separated by commas, got {text!r}") from None
-    if not all(100.0 <= v <= 10_000.0 for v in vals):
-        raise argparse.ArgumentTypeError(f"each must be in [100, 10000] Hz, got {text!r}")
-    return vals
-
-
-def _seconds(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
-    if not 1.0 <= v <= 600.0:
-        raise argparse.ArgumentTypeError(f"{text!r} not in [1, 600]")
-    return v
-
-
 def docs_lines(res: dict[str, Any]) -> list[str]:
     load = ", ".join(f"{x:g}" for x in res["load_avg_1_5_15"])
     lines = [f"Measured by `python bench/bench_floor.py --vehicles "
@@ -489,12 +458,13 @@ def docs_lines(res: dict[str, Any]) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--vehicles", type=_ints, default=[1],
+    ap.add_argument("--vehicles", type=number_list(int, 1, 16), default=[1],
                     help="vehicle counts, e.g. 1,2,4 (default 1: a flight)")
-    ap.add_argument("--device-hz", type=_hzs, default=[1000.0],
+    ap.add_argument("--device-hz", type=number_list(float, 100.0, 10_000.0, "Hz"),
+                    default=[1000.0],
                     help="the joysticks' and devices' loop rates, e.g. 1000,250 (default 1000)")
-    ap.add_argument("--seconds", type=_seconds, default=20.0,
-                    help="per run, 1-600 (default 20)")
+    ap.add_argument("--seconds", type=seconds_up_to(600.0), default=20.0,
+                    help="per run, up to 600 (default 20)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--write-docs", action="store_true",
                     help="write the figures into docs/benchmarks.md")

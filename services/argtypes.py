@@ -7,6 +7,7 @@ import math
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 
 def positive_float(text: str) -> float:
@@ -39,6 +40,25 @@ def seconds_up_to(max_s: float) -> Callable[[str], float]:
         if value > max_s:
             raise argparse.ArgumentTypeError(f"must be in (0, {max_s:g}] s, got {text!r}")
         return value
+
+    return parse
+
+
+def number_list(kind: type[int] | type[float], lo: float, hi: float, unit: str = ""
+                ) -> Callable[[str], list[Any]]:
+    """A type for numbers separated by commas (`kind` int or float), each in [lo, hi]."""
+    what = "integers" if kind is int else "numbers"
+    span = f"[{lo:g}, {hi:g}]{' ' + unit if unit else ''}"
+
+    def parse(text: str) -> list[Any]:
+        try:
+            values = [kind(x) for x in text.split(",")]
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected {what} separated by commas, got {text!r}") from None
+        if not all(lo <= v <= hi for v in values):  # a nan fails too
+            raise argparse.ArgumentTypeError(f"each must be in {span}, got {text!r}")
+        return values
 
     return parse
 

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from pathlib import Path
 
 import pytest
 
-from services.argtypes import finite_float, out_dir_problem, seconds_up_to
+from services.argtypes import finite_float, number_list, out_dir_problem, seconds_up_to
 from services.cli import main
 
 
@@ -74,3 +75,24 @@ def test_an_unusable_out_dir_is_refused_before_anything_starts(
     cap = capsys.readouterr()
     assert cap.out == ""
     assert cap.err == f"dkb {command[0]}: --out {out}: {reason}\n"
+
+
+@pytest.mark.parametrize(("kind", "text", "result", "error"), [
+    (int, "1,2,4", [1, 2, 4], None),
+    (int, "0", None, "each must be in [1, 16], got '0'"),
+    (int, "1,x", None, "expected integers separated by commas, got '1,x'"),
+    (float, "1000,250", [1000.0, 250.0], None),
+    (float, "50", None, "each must be in [100, 10000] Hz, got '50'"),
+    (float, "nan", None, "each must be in [100, 10000] Hz, got 'nan'"),
+    (float, "", None, "expected numbers separated by commas, got ''"),
+])
+def test_number_list(kind: type[int] | type[float], text: str, result: list[float] | None,
+                     error: str | None) -> None:
+    """Numbers separated by commas, each in range; an error names the value."""
+    lo, hi, unit = (1, 16, "") if kind is int else (100.0, 10_000.0, "Hz")
+    parse = number_list(kind, lo, hi, unit)
+    if error is None:
+        assert parse(text) == result
+    else:
+        with pytest.raises(argparse.ArgumentTypeError, match=re.escape(error)):
+            parse(text)
